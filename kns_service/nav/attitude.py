@@ -1,0 +1,244 @@
+"""Attitude math on batches: quaternions, DCMs, Euler angles, rotation vectors.
+
+Quaternions are scalar first, ``q = [w, x, y, z]``; ``q_ab`` and ``C_ab`` project vectors
+from frame b to frame a. Euler angles are ``[roll, pitch, yaw]`` (ZYX).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def skew(v):
+    """Cross-product matrix [v x], shape (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape + (3,))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    out[..., 0, 1], out[..., 0, 2] = -z, y
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
+
+
+def cross(a, b):
+    """Cross product a x b along the last axis (faster than np.cross on small batches)."""
+    out = np.empty(np.broadcast_shapes(np.shape(a), np.shape(b)))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def matvec(C, v):
+    """C @ v for batches of 3x3 matrices and 3-vectors."""
+    return np.einsum("...ij,...j->...i", C, v)
+
+
+def quat_mul(p, q):
+    """Hamilton product p * q; ``q_ac = quat_mul(q_ab, q_bc)``."""
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
+    out[..., 0] = pw * qw - px * qx - py * qy - pz * qz
+    out[..., 1] = pw * qx + px * qw + py * qz - pz * qy
+    out[..., 2] = pw * qy - px * qz + py * qw + pz * qx
+    out[..., 3] = pw * qz + px * qy - py * qx + pz * qw
+    return out
+
+
+def quat_conj(q):
+    """Conjugate (inverse of a unit quaternion): q_ba from q_ab."""
+    out = np.array(q, dtype=float)
+    out[..., 1:] *= -1.0
+    return out
+
+
+def quat_normalize(q):
+    """Unit quaternion with non-negative scalar part."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_to_dcm(q):
+    """DCM C_ab of a unit quaternion q_ab."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(q.shape[:-1] + (3, 3))
+    out[..., 0, 0] = w * w + x * x - y * y - z * z
+    out[..., 0, 1] = 2.0 * (x * y - w * z)
+    out[..., 0, 2] = 2.0 * (x * z + w * y)
+    out[..., 1, 0] = 2.0 * (x * y + w * z)
+    out[..., 1, 1] = w * w - x * x + y * y - z * z
+    out[..., 1, 2] = 2.0 * (y * z - w * x)
+    out[..., 2, 0] = 2.0 * (x * z - w * y)
+    out[..., 2, 1] = 2.0 * (y * z + w * x)
+    out[..., 2, 2] = w * w - x * x - y * y + z * z
+    return out
+
+
+def dcm_to_quat(C):
+    """Unit quaternion q_ab of a DCM C_ab (Shepperd's method, stable for any rotation)."""
+    C = np.asarray(C, dtype=float)
+    tr = C[..., 0, 0] + C[..., 1, 1] + C[..., 2, 2]
+    cand = np.stack([tr, C[..., 0, 0], C[..., 1, 1], C[..., 2, 2]], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    q = np.empty(C.shape[:-2] + (4,))
+    # each branch divides by the largest of the four squared components
+    w4 = np.sqrt(np.maximum(1.0 + 2.0 * cand[..., 0] - tr, 0.0)) * 2.0  # 4w when k == 0
+    x4 = np.sqrt(np.maximum(1.0 + 2.0 * cand[..., 1] - tr, 0.0)) * 2.0
+    y4 = np.sqrt(np.maximum(1.0 + 2.0 * cand[..., 2] - tr, 0.0)) * 2.0
+    z4 = np.sqrt(np.maximum(1.0 + 2.0 * cand[..., 3] - tr, 0.0)) * 2.0
+    d21 = C[..., 2, 1] - C[..., 1, 2]
+    d02 = C[..., 0, 2] - C[..., 2, 0]
+    d10 = C[..., 1, 0] - C[..., 0, 1]
+    s01 = C[..., 0, 1] + C[..., 1, 0]
+    s02 = C[..., 0, 2] + C[..., 2, 0]
+    s12 = C[..., 1, 2] + C[..., 2, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        branches = [
+            np.stack([w4 / 4, d21 / w4, d02 / w4, d10 / w4], axis=-1),
+            np.stack([d21 / x4, x4 / 4, s01 / x4, s02 / x4], axis=-1),
+            np.stack([d02 / y4, s01 / y4, y4 / 4, s12 / y4], axis=-1),
+            np.stack([d10 / z4, s02 / z4, s12 / z4, z4 / 4], axis=-1),
+        ]
+    for i, b in enumerate(branches):
+        q = np.where((k == i)[..., None], b, q)
+    return quat_normalize(q)
+
+
+def euler_to_dcm(euler_rad):
+    """C_nb from Euler angles [roll, pitch, yaw] (rad), C_nb = Rz(yaw) Ry(pitch) Rx(roll)."""
+    e = np.asarray(euler_rad, dtype=float)
+    cr, sr = np.cos(e[..., 0]), np.sin(e[..., 0])
+    cp, sp = np.cos(e[..., 1]), np.sin(e[..., 1])
+    cy, sy = np.cos(e[..., 2]), np.sin(e[..., 2])
+    out = np.empty(e.shape[:-1] + (3, 3))
+    out[..., 0, 0] = cp * cy
+    out[..., 0, 1] = sr * sp * cy - cr * sy
+    out[..., 0, 2] = cr * sp * cy + sr * sy
+    out[..., 1, 0] = cp * sy
+    out[..., 1, 1] = sr * sp * sy + cr * cy
+    out[..., 1, 2] = cr * sp * sy - sr * cy
+    out[..., 2, 0] = -sp
+    out[..., 2, 1] = sr * cp
+    out[..., 2, 2] = cr * cp
+    return out
+
+
+def dcm_to_euler(C):
+    """Euler angles [roll, pitch, yaw] (rad) of C_nb; yaw in (-pi, pi]."""
+    C = np.asarray(C, dtype=float)
+    out = np.empty(C.shape[:-2] + (3,))
+    out[..., 0] = np.arctan2(C[..., 2, 1], C[..., 2, 2])
+    out[..., 1] = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
+    out[..., 2] = np.arctan2(C[..., 1, 0], C[..., 0, 0])
+    return out
+
+
+def euler_to_quat(euler_rad):
+    """q_nb from Euler angles [roll, pitch, yaw] (rad)."""
+    e = np.asarray(euler_rad, dtype=float)
+    cr, sr = np.cos(e[..., 0] / 2), np.sin(e[..., 0] / 2)
+    cp, sp = np.cos(e[..., 1] / 2), np.sin(e[..., 1] / 2)
+    cy, sy = np.cos(e[..., 2] / 2), np.sin(e[..., 2] / 2)
+    out = np.empty(e.shape[:-1] + (4,))
+    out[..., 0] = cr * cp * cy + sr * sp * sy
+    out[..., 1] = sr * cp * cy - cr * sp * sy
+    out[..., 2] = cr * sp * cy + sr * cp * sy
+    out[..., 3] = cr * cp * sy - sr * sp * cy
+    return quat_normalize(out)
+
+
+def quat_to_euler(q):
+    """Euler angles [roll, pitch, yaw] (rad) of q_nb."""
+    return dcm_to_euler(quat_to_dcm(q))
+
+
+def rotvec_to_quat(phi):
+    """Quaternion of the rotation vector phi (rad); series expansion near zero."""
+    phi = np.asarray(phi, dtype=float)
+    a2 = np.sum(phi * phi, axis=-1)
+    a = np.sqrt(a2)
+    small = a2 < 1e-8
+    safe = np.where(small, 1.0, a)
+    c = np.where(small, 1.0 - a2 / 8.0, np.cos(safe / 2.0))
+    s = np.where(small, 0.5 - a2 / 48.0, np.sin(safe / 2.0) / safe)  # sin(a/2)/a
+    out = np.empty(phi.shape[:-1] + (4,))
+    out[..., 0] = c
+    out[..., 1:] = s[..., None] * phi
+    return out
+
+
+def quat_to_rotvec(q):
+    """Rotation vector (rad, |phi| <= pi) of a unit quaternion."""
+    q = quat_normalize(q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    a = 2.0 * np.arctan2(s, q[..., 0])
+    small = s < 1e-8
+    k = np.where(small, 2.0 / q[..., 0], a / np.where(small, 1.0, s))  # a/s -> 2/w as s -> 0
+    return k[..., None] * v
+
+
+def rotvec_to_dcm(phi):
+    """DCM exp([phi x]) of a rotation vector (rad)."""
+    return quat_to_dcm(rotvec_to_quat(phi))
+
+
+def dcm_to_rotvec(C):
+    """Rotation vector (rad) of a DCM."""
+    return quat_to_rotvec(dcm_to_quat(C))
+
+
+def quat_rotate(q_ab, v_b):
+    """v_a = C_ab v_b for a quaternion q_ab."""
+    q = np.asarray(q_ab, dtype=float)
+    u = q[..., 1:]
+    t = 2.0 * cross(u, v_b)
+    return v_b + q[..., :1] * t + cross(u, t)
+
+
+def orthonormalize_dcm(C):
+    """Nearest orthonormal matrix (one symmetric correction step, C (3I - C^T C) / 2)."""
+    C = np.asarray(C, dtype=float)
+    return 0.5 * C @ (3.0 * np.eye(3) - np.swapaxes(C, -1, -2) @ C)
+
+
+def attitude_error_psi(C_nb_est, C_nb_true):
+    """Small-angle attitude error psi_n (rad) with C_nb_est = (I - [psi x]) C_nb_true."""
+    return -dcm_to_rotvec(np.asarray(C_nb_est) @ np.swapaxes(C_nb_true, -1, -2))
+
+
+def wrap_pi(angle_rad):
+    """Angle wrapped to [-pi, pi)."""
+    return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def euler_rates_to_body_rate(euler_rad, euler_rate_radps):
+    """Body angular rate omega_nb_b (rad/s) of frame b relative to n from Euler angles
+    [roll, pitch, yaw] (rad) and their time derivatives (rad/s)."""
+    e = np.asarray(euler_rad, dtype=float)
+    d = np.asarray(euler_rate_radps, dtype=float)
+    cr, sr = np.cos(e[..., 0]), np.sin(e[..., 0])
+    cp, sp = np.cos(e[..., 1]), np.sin(e[..., 1])
+    out = np.empty(np.broadcast_shapes(e.shape, d.shape))
+    out[..., 0] = d[..., 0] - d[..., 2] * sp
+    out[..., 1] = d[..., 1] * cr + d[..., 2] * sr * cp
+    out[..., 2] = -d[..., 1] * sr + d[..., 2] * cr * cp
+    return out
+
+
+def rotvec_right_jacobian(phi):
+    """Right Jacobian J_r of SO(3): exp([(phi + d) x]) ~= exp([phi x]) exp([(J_r d) x]),
+    so J_r maps a rotation-vector rate to the body rate (omega_b = J_r phi')."""
+    phi = np.asarray(phi, dtype=float)
+    a2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    a = np.sqrt(a2)
+    small = a2 < 1e-8
+    safe_a = np.where(small, 1.0, a)
+    c1 = np.where(small, 0.5 - a2 / 24.0, (1.0 - np.cos(safe_a)) / safe_a**2)
+    c2 = np.where(small, 1.0 / 6.0 - a2 / 120.0, (safe_a - np.sin(safe_a)) / safe_a**3)
+    K = skew(phi)
+    return np.eye(3) - c1 * K + c2 * (K @ K)

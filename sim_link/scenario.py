@@ -1,0 +1,57 @@
+"""Scenarios: a truth trajectory, the sensors' truth error models and the timeline of
+aiding (GNSS on, GNSS lost, outages), loaded from ``config/scenarios/NAME.toml``."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from kns_service.configschema import ConfigError, build, load_toml, param
+
+from .trajectory import TrajectoryConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
+
+
+@dataclass(frozen=True)
+class Outage:
+    """A window without GNSS."""
+
+    start_s: float = param(min=0.0, unit="s")
+    duration_s: float = param(min=0.0, unit="s")
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """When each aiding source is available, in seconds from the start of the trajectory."""
+
+    imu_rate_hz: float = param(100.0, min=10.0, max=2000.0, unit="Hz")
+    gnss_on_s: float = param(150.0, min=0.0, unit="s", doc="GNSS integration switches on")
+    gnss_lost_s: float | None = param(None, min=0.0, unit="s", doc="GNSS lost for good")
+    gnss_outage: tuple[Outage, ...] = param(default_factory=tuple)
+    rvs_on_s: float | None = param(None, min=0.0, unit="s", doc="RVS available from")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete simulated flight."""
+
+    name: str = param()
+    description: str = param("")
+    trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig)
+    timeline: Timeline = param(default_factory=Timeline)
+
+
+def scenario_names() -> list[str]:
+    """Names of the scenarios shipped in config/scenarios."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A scenario by shipped name (``paper-gnss``) or by TOML file path."""
+    p = Path(name_or_path)
+    if not p.suffix:
+        p = SCENARIO_DIR / f"{name_or_path}.toml"
+        if not p.exists():
+            raise ConfigError(f"unknown scenario {name_or_path!r}; known: "
+                              + ", ".join(scenario_names()))
+    return build(Scenario, load_toml(p))
