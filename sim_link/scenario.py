@@ -7,6 +7,7 @@ from pathlib import Path
 
 from kns_service.configschema import ConfigError, build, load_toml, param
 
+from .sensors import GnssErrorConfig, ImuErrorConfig, RvsErrorConfig
 from .trajectory import TrajectoryConfig
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
@@ -32,6 +33,19 @@ class Timeline:
 
 
 @dataclass(frozen=True)
+class InitialErrors:
+    """How the INS is initialised in the simulated flight (truth of the initial errors)."""
+
+    pos_h_sigma_m: float = param(160.0, min=0.0, unit="m", doc="start point, per N/E axis")
+    pos_v_sigma_m: float = param(30.0, min=0.0, unit="m", doc="start height")
+    heading_source: str = param("config", choices=("config", "gyrocompass"))
+    heading_sigma_deg: float = param(2.0, min=0.0, max=30.0, unit="deg",
+                                     doc="error of a configured heading")
+    alignment_s: float = param(60.0, min=1.0, max=3600.0, unit="s",
+                               doc="stationary levelling (and gyrocompassing) window")
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete simulated flight."""
 
@@ -39,6 +53,10 @@ class Scenario:
     description: str = param("")
     trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig)
     timeline: Timeline = param(default_factory=Timeline)
+    initial: InitialErrors = param(default_factory=InitialErrors)
+    imu: ImuErrorConfig = param(default_factory=ImuErrorConfig)
+    gnss: GnssErrorConfig = param(default_factory=GnssErrorConfig)
+    rvs: RvsErrorConfig = param(default_factory=RvsErrorConfig)
 
 
 def scenario_names() -> list[str]:

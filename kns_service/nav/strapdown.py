@@ -67,6 +67,7 @@ class Strapdown:
         self._dlat_prev = None   # last step's position/velocity change, for mid-interval
         self._dh_prev = None     # extrapolation
         self._dvn_prev = None
+        self.last_dv_sf_n = None
 
     def reset_history(self) -> None:
         """Forget the previous interval (after a gap in the IMU stream)."""
@@ -100,6 +101,7 @@ class Strapdown:
         C_nb = quat_to_dcm(s.q_nb)
         dv_sf_n = np.einsum("...ij,...j->...i", C_nb, dv_b)
         dv_sf_n = dv_sf_n - 0.5 * cross(zeta_n, dv_sf_n)
+        self.last_dv_sf_n = dv_sf_n            # specific-force increment in n, for users
         g_n = earth.gravity_n(lat_m, h_m)
         dv_n = dv_sf_n + (g_n - cross(2.0 * w_ie + w_en, v_m)) * dt_s
         v_new = s.v_n_mps + dv_n

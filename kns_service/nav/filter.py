@@ -1,0 +1,291 @@
+"""The navigation filter: strapdown INS + error-state closed-loop Kalman filter, batched.
+
+Wires the mechanization, the error model and the Kalman engine. The INS runs at the IMU
+rate on bias-compensated increments; the covariance is propagated at ``cov_rate_hz``;
+measurement models (``kns_service.aiding``) hand in ``(innovation, H, R)``; estimated
+INS errors are fed back after every update and their states reset. Pure: no I/O, no
+clock; time is the IMU timeline handed in.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..configschema import param
+from . import earth
+from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
+from .error_model import ErrorModelConfig, continuous_F, noise_psd
+from .kalman import chi2_gate, discretize, guard_covariance, predict, update
+from .state_layout import StateLayout
+from .strapdown import NavState, Strapdown
+
+PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
+FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
+
+
+@dataclass(frozen=True)
+class InitialSigma:
+    """1-sigma of the initial error state (used where the state has the block)."""
+
+    pos_h_m: float = param(200.0, min=0.0, unit="m")
+    pos_v_m: float = param(50.0, min=0.0, unit="m")
+    vel_mps: float = param(0.5, min=0.0, unit="m/s")
+    tilt_rad: float = param(1e-3, min=0.0, unit="rad")
+    heading_rad: float = param(0.05, min=0.0, unit="rad")
+    tau_gnss_s: float = param(0.3, min=0.0, unit="s")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """One configuration of the engine: which blocks, which measurements, which rates."""
+
+    mode: str = param("full", choices=("paper", "full"))
+    scale_factors: bool = param(False, doc="add gyro/accel scale-factor states (full only)")
+    cov_rate_hz: float = param(10.0, min=1.0, max=200.0, unit="Hz")
+    gate_probability: float = param(0.9999, min=0.5, max=1.0 - 1e-12)
+    gnss_vel_latency_s: float = param(1.0, min=0.0, max=3.0, unit="s",
+                                      doc="nominal latency compensated from INS history")
+    gnss_use_position: bool = param(True)
+    gnss_use_vertical_velocity: bool = param(True)
+    gnss_pos_white_sigma_m: float = param(0.2, min=0.01, unit="m")
+    gnss_vel_sigma_mps: float = param(0.015, min=0.001, unit="m/s", doc="if not reported")
+    model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
+    initial: InitialSigma = param(default_factory=InitialSigma)
+
+    def blocks(self) -> tuple[str, ...]:
+        if self.mode == "paper":
+            return PAPER_BLOCKS
+        extra = ("sg", "sa") if self.scale_factors else ()
+        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:]
+
+    @classmethod
+    def paper(cls) -> "FilterConfig":
+        """The paper's reduced SINS+GNSS filter (SPEC §1.4)."""
+        return cls(mode="paper", gnss_vel_latency_s=0.0, gnss_use_position=False,
+                   gnss_use_vertical_velocity=False, initial=InitialSigma(tau_gnss_s=1.0))
+
+
+@dataclass
+class SensorEstimates:
+    """Estimated sensor errors used to compensate the IMU and the aiding sources (B, ...)."""
+
+    gyro_bias_radps: np.ndarray
+    accel_bias_mps2: np.ndarray
+    gyro_scale: np.ndarray
+    accel_scale: np.ndarray
+    tau_gnss_s: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class UpdateStatus:
+    """What one measurement update did, per realization."""
+
+    name: str
+    innovation: np.ndarray       # (B, m)
+    nis: np.ndarray              # (B,) normalized innovation squared
+    accepted: np.ndarray         # (B,) bool
+    rejected_gate: np.ndarray    # (B,) bool
+
+
+class NavFilter:
+    """Strapdown INS with a closed-loop error-state Kalman filter for B realizations."""
+
+    def __init__(self, cfg: FilterConfig, nav0: NavState, imu_dt_s: float,
+                 history_s: float = 3.0):
+        self.cfg = cfg
+        self.layout = StateLayout(cfg.blocks())
+        self.ins = Strapdown(nav0)
+        B = np.shape(nav0.lat_rad)[0]
+        self.B = B
+        self.t_s = 0.0
+        self.imu_dt_s = imu_dt_s
+        self.x = np.zeros((B, self.layout.n))
+        self.P = np.broadcast_to(self._initial_P(), (B, self.layout.n, self.layout.n)).copy()
+        self.q_psd = noise_psd(self.layout, cfg.model)
+        self.est = SensorEstimates(np.zeros((B, 3)), np.zeros((B, 3)), np.zeros((B, 3)),
+                                   np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s))
+        self._feedback_idx = self.layout.feedback_indices()
+        self._cov_dt_s = 1.0 / cfg.cov_rate_hz
+        self._acc_t = 0.0
+        self._acc_dth = np.zeros((B, 3))
+        self._acc_dv = np.zeros((B, 3))
+        n_hist = int(np.ceil(history_s / imu_dt_s)) + 3
+        self._hist_v = np.zeros((n_hist, B, 3))
+        self._hist_f = np.zeros((n_hist, B, 3))
+        self._hist_t = np.full(n_hist, -np.inf)
+        self._hist_i = 0
+        self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
+
+    # --- covariance ---------------------------------------------------------------
+    def _initial_P(self):
+        L, s = self.layout, self.cfg.initial
+        d = np.zeros(L.n)
+        m = self.cfg.model
+
+        def put(block, value):
+            if block in L:
+                d[L[block]] = np.asarray(value) ** 2
+
+        put("dr", [s.pos_h_m, s.pos_h_m, s.pos_v_m])
+        put("dv", [s.vel_mps] * 3)
+        put("dv_h", [s.vel_mps] * 2)
+        put("psi", [s.tilt_rad, s.tilt_rad, s.heading_rad])
+        put("bg", [m.gyro_bias_sigma_radps] * 3)
+        put("ba", [m.accel_bias_sigma_mps2] * 3)
+        put("sg", [m.gyro_scale_sigma] * 3)
+        put("sa", [m.accel_scale_sigma] * 3)
+        put("tau_gnss", s.tau_gnss_s)
+        put("gnss_pb", [m.gnss_pos_sys_h_sigma_m, m.gnss_pos_sys_h_sigma_m,
+                        m.gnss_pos_sys_v_sigma_m])
+        if "gnss_pc" in L:
+            beta = 1.0 / m.gnss_pos_corr_tau_s
+            d[L["gnss_pc"]] = np.tile([m.gnss_pos_corr_sigma_m**2,
+                                       (beta * m.gnss_pos_corr_sigma_m) ** 2], 3)
+        put("gnss_vb", [m.gnss_vel_sys_sigma_mps] * 3)
+        return np.diag(d)
+
+    def propagate_covariance(self) -> None:
+        """Propagate x and P over the time accumulated since the last propagation."""
+        T = self._acc_t
+        if T <= 0.0:
+            return
+        s = self.ins.state
+        f_b = self._acc_dv / T
+        w_b = self._acc_dth / T
+        F = continuous_F(self.layout, self.cfg.model, quat_to_dcm(s.q_nb), f_b, w_b,
+                         s.lat_rad, s.h_m, s.v_n_mps)
+        Phi, Qd = discretize(F, self.q_psd, T)
+        self.x, self.P = predict(self.x, self.P, Phi, Qd)
+        self._acc_t = 0.0
+        self._acc_dth[:] = 0.0
+        self._acc_dv[:] = 0.0
+
+    # --- INS ----------------------------------------------------------------------
+    def compensate(self, dtheta_b_rad, dv_b_mps, dt_s):
+        """Increments corrected with the estimated biases and scale factors."""
+        e = self.est
+        dth = (dtheta_b_rad - e.gyro_bias_radps * dt_s) / (1.0 + e.gyro_scale)
+        dv = (dv_b_mps - e.accel_bias_mps2 * dt_s) / (1.0 + e.accel_scale)
+        return dth, dv
+
+    def propagate(self, dtheta_b_rad, dv_b_mps, dt_s) -> NavState:
+        """One IMU interval: compensation, mechanization, history, covariance when due."""
+        dth, dv = self.compensate(dtheta_b_rad, dv_b_mps, dt_s)
+        s = self.ins.step(dth, dv, dt_s)
+        self.t_s += dt_s
+        i = self._hist_i % len(self._hist_t)
+        self._hist_t[i] = self.t_s
+        self._hist_v[i] = s.v_n_mps
+        self._hist_f[i] = self.ins.last_dv_sf_n / dt_s
+        self._hist_i += 1
+        self._acc_t += dt_s
+        self._acc_dth += dth
+        self._acc_dv += dv
+        if self._acc_t >= self._cov_dt_s - 1e-9:
+            self.propagate_covariance()
+        return s
+
+    def history_at(self, t_s):
+        """INS velocity v_n (m/s), kinematic acceleration dv_n/dt (m/s^2) and specific
+        force f_n (m/s^2) at times t_s (B,), interpolated from the IMU-rate history."""
+        n = len(self._hist_t)
+        order = (np.arange(n) + self._hist_i) % n            # oldest first
+        ht = self._hist_t[order]
+        valid = np.isfinite(ht)
+        ht, hv, hf = ht[valid], self._hist_v[order][valid], self._hist_f[order][valid]
+        t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
+        j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
+        w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
+        b = np.arange(self.B)
+        v = hv[j, b] * (1 - w) + hv[j + 1, b] * w
+        a = (hv[j + 1, b] - hv[j, b]) / (ht[j + 1] - ht[j])[:, None]
+        f = hf[j, b] * (1 - w) + hf[j + 1, b] * w
+        return v, a, f
+
+    # --- updates ------------------------------------------------------------------
+    def apply_update(self, name, innov, H, R, mask=None, gate=True) -> UpdateStatus:
+        """Kalman update with a measurement model's (innovation, H, R), then feedback."""
+        self.propagate_covariance()
+        innov = innov - np.einsum("bij,bj->bi", H, self.x)
+        thr = chi2_gate(innov.shape[1], self.cfg.gate_probability) if gate else None
+        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask)
+        self.P = guard_covariance(self.P)
+        considered = np.ones(self.B, bool) if mask is None else mask
+        rejected = considered & ~acc
+        self.counters["gate_rejected"] += rejected
+        self.counters["updates"] += acc
+        self.feedback()
+        return UpdateStatus(name, innov, nis, acc, rejected)
+
+    def feedback(self) -> None:
+        """Move the estimated INS errors into the solution and sensor estimates; reset."""
+        L, x, s = self.layout, self.x, self.ins.state
+        if "dr" in L:
+            dr = x[:, L["dr"]]
+            r_n, r_e = earth.radii_m(s.lat_rad)
+            s.lat_rad = s.lat_rad - dr[:, 0] / (r_n + s.h_m)
+            s.lon_rad = s.lon_rad - dr[:, 1] / ((r_e + s.h_m) * np.cos(s.lat_rad))
+            s.h_m = s.h_m + dr[:, 2]
+        dv = np.zeros((self.B, 3))
+        if "dv" in L:
+            dv = x[:, L["dv"]]
+        elif "dv_h" in L:
+            dv[:, :2] = x[:, L["dv_h"]]
+        s.v_n_mps = s.v_n_mps - dv
+        self._hist_v -= dv[None]                       # keep the latency history consistent
+        if "psi" in L:
+            # C_true = exp([psi x]) C_est
+            s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(x[:, L["psi"]]), s.q_nb))
+        e = self.est
+        if "bg" in L:
+            e.gyro_bias_radps = e.gyro_bias_radps + x[:, L["bg"]]
+        if "ba" in L:
+            e.accel_bias_mps2 = e.accel_bias_mps2 + x[:, L["ba"]]
+        if "sg" in L:
+            e.gyro_scale = e.gyro_scale + x[:, L["sg"]]
+        if "sa" in L:
+            e.accel_scale = e.accel_scale + x[:, L["sa"]]
+        if "tau_gnss" in L:
+            e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
+        for name in ("gamma", "tau_rvs", "k_rvs"):
+            if name in L:
+                e.extra[name] = e.extra.get(name, 0.0) + x[:, L[name]]
+        x[:, self._feedback_idx] = 0.0
+
+    def reset_position_velocity(self, lat_rad, lon_rad, h_m, v_n_mps, sigma_pos_ned_m,
+                                sigma_vel_mps, mask=None) -> None:
+        """Reset position and velocity to an external fix (GNSS-on); the covariance of the
+        reset states is set to the fix's and their correlations cleared."""
+        mask = np.ones(self.B, bool) if mask is None else mask
+        self.propagate_covariance()
+        s, L = self.ins.state, self.layout
+        s.lat_rad = np.where(mask, lat_rad, s.lat_rad)
+        s.lon_rad = np.where(mask, lon_rad, s.lon_rad)
+        s.h_m = np.where(mask, h_m, s.h_m)
+        s.v_n_mps = np.where(mask[:, None], v_n_mps, s.v_n_mps)
+        self.ins.reset_history()
+        # After the reset the INS error is the fix's error: dr = pb + pc_x + white,
+        # dv = vb + white. Rows of the reset states are rebuilt from those relations.
+        n = L.n
+        for block, sig, err_blocks in (("dr", sigma_pos_ned_m, ("gnss_pb", "gnss_pc")),
+                                       ("dv", sigma_vel_mps, ("gnss_vb",)),
+                                       ("dv_h", np.asarray(sigma_vel_mps)[..., :2], ())):
+            if block not in L:
+                continue
+            sl = L[block]
+            m = sl.stop - sl.start
+            G = np.zeros((m, n))                  # reset state = G @ x_error + white
+            for eb in err_blocks:
+                if eb in L:
+                    e = L[eb]
+                    step = 2 if eb == "gnss_pc" else 1
+                    G[np.arange(m), e.start + step * np.arange(m)] = 1.0
+            P = self.P[mask]
+            cross_cov = G @ P                     # (Bm, m, n)
+            P[:, sl, :] = cross_cov
+            P[:, :, sl] = np.swapaxes(cross_cov, -1, -2)
+            P[:, sl, sl] = cross_cov @ G.T + np.eye(m) * np.asarray(sig, float) ** 2
+            self.P[mask] = P
+        self._hist_t[:] = -np.inf

@@ -1,0 +1,84 @@
+"""Batched Kalman engine: covariance propagation, Joseph-form update with chi-square
+gating, and the guards that keep P symmetric positive definite. Leading axis = batch."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+
+def discretize(F, q_psd, dt_s):
+    """Transition Phi = I + F dt + (F dt)^2 / 2 and process noise
+    Qd = Qc dt + (F Qc + Qc F^T) dt^2 / 2 (Van Loan to second order) from the continuous
+    F (B, n, n) and a diagonal noise PSD given as its diagonal ``q_psd`` (n,)."""
+    n = F.shape[-1]
+    Fdt = F * dt_s
+    Phi = Fdt @ Fdt
+    Phi *= 0.5
+    Phi += Fdt
+    Phi += np.eye(n)
+    FQ = Fdt * (0.5 * dt_s * q_psd)                 # F Qc dt^2 / 2, Qc diagonal
+    Qd = FQ + np.swapaxes(FQ, -1, -2)
+    Qd += np.diag(q_psd * dt_s)
+    return Phi, Qd
+
+
+def predict(x, P, Phi, Qd):
+    """x <- Phi x, P <- Phi P Phi^T + Qd (symmetrized at the next update)."""
+    x = np.einsum("...ij,...j->...i", Phi, x)
+    P = (Phi @ P) @ np.ascontiguousarray(np.swapaxes(Phi, -1, -2))
+    P += Qd
+    return x, P
+
+
+def symmetrize(P):
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def chi2_gate(dof: int, probability: float) -> float:
+    """Chi-square threshold of the innovation test (e.g. probability 0.9999)."""
+    return float(chi2.ppf(probability, dof))
+
+
+def update(x, P, innov, H, R, gate=None, mask=None):
+    """Joseph-form update of the batch. ``innov`` (B, m) is z - H x_prior for the error
+    state (z the measured difference), H (B, m, n), R (m, m) or (B, m, m).
+
+    Realizations with ``mask`` False, or whose normalized innovation squared exceeds
+    ``gate``, are left untouched. Returns (x, P, nis (B,), accepted (B,) bool).
+    Joseph form (I - KH) P (I - KH)^T + K R K^T keeps P positive semi-definite
+    under rounding and with a sub-optimal gain."""
+    B, m = innov.shape
+    n = P.shape[-1]
+    Ht = np.swapaxes(H, -1, -2)
+    PHt = P @ Ht
+    S = H @ PHt + R
+    S = symmetrize(S)
+    Sinv = np.linalg.inv(S)
+    nis = np.einsum("bi,bij,bj->b", innov, Sinv, innov)
+    accepted = np.isfinite(nis)
+    if mask is not None:
+        accepted &= mask
+    if gate is not None:
+        accepted &= nis <= gate
+    if not accepted.any():
+        return x, P, nis, accepted
+    K = PHt @ Sinv
+    I_KH = np.eye(n) - K @ H
+    P_new = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+    x_new = x + np.einsum("bij,bj->bi", K, innov)
+    acc = accepted[:, None]
+    x = np.where(acc, x_new, x)
+    P = np.where(acc[:, :, None], symmetrize(P_new), P)
+    return x, P, nis, accepted
+
+
+def guard_covariance(P, floor=1e-30):
+    """P symmetrized, with non-positive diagonal entries and negative eigenvalues lifted
+    (only for the realizations that need it)."""
+    P = symmetrize(P)
+    d = np.diagonal(P, axis1=-2, axis2=-1)
+    bad = (d <= 0).any(axis=-1) | ~np.isfinite(d).all(axis=-1)
+    if bad.any():
+        w, V = np.linalg.eigh(np.nan_to_num(P[bad]))
+        P[bad] = (V * np.maximum(w, floor)[..., None, :]) @ np.swapaxes(V, -1, -2)
+    return P

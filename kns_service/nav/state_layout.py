@@ -1,0 +1,62 @@
+"""Named slices of the error-state vector, assembled from blocks.
+
+Block names used by the error model and the measurement models:
+
+    dr        position error, NED (m)                              3
+    dv        velocity error, NED (m/s)                            3
+    dv_h      horizontal velocity error N, E (m/s) -- paper model  2
+    psi       attitude error psi_n (rad)                           3
+    bg        residual gyro bias, body (rad/s)                     3
+    ba        residual accelerometer bias, body (m/s^2)            3
+    sg, sa    residual gyro / accelerometer scale factor (-)       3 each
+    tau_gnss  residual GNSS velocity latency (s)                   1
+    gnss_pb   GNSS systematic position error, NED (m)              3
+    gnss_pc   GNSS correlated position error, 2nd-order shaping
+              filter states [x, x'] per NED axis (m, m/s)          6
+    gnss_vb   GNSS systematic velocity error, NED (m/s)            3
+    gamma     RVS antenna misalignment (rad)                       3
+    tau_rvs   residual RVS velocity latency (s)                    1
+    k_rvs     residual Doppler scale factor (-)                    1
+"""
+from __future__ import annotations
+
+BLOCK_SIZES = {"dr": 3, "dv": 3, "dv_h": 2, "psi": 3, "bg": 3, "ba": 3, "sg": 3, "sa": 3,
+               "tau_gnss": 1, "gnss_pb": 3, "gnss_pc": 6, "gnss_vb": 3, "gamma": 3,
+               "tau_rvs": 1, "k_rvs": 1}
+
+# INS error blocks: fed back into the navigation solution and reset after each update.
+FEEDBACK_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "tau_gnss", "gamma",
+                   "tau_rvs", "k_rvs")
+
+
+class StateLayout:
+    """Ordered blocks of the error state with their slices."""
+
+    def __init__(self, blocks):
+        self.blocks = tuple(blocks)
+        unknown = [b for b in self.blocks if b not in BLOCK_SIZES]
+        if unknown:
+            raise ValueError(f"unknown state blocks {unknown}; known: {sorted(BLOCK_SIZES)}")
+        if "dv" in self.blocks and "dv_h" in self.blocks:
+            raise ValueError("state blocks 'dv' and 'dv_h' exclude each other")
+        self._slices = {}
+        i = 0
+        for b in self.blocks:
+            self._slices[b] = slice(i, i + BLOCK_SIZES[b])
+            i += BLOCK_SIZES[b]
+        self.n = i
+
+    def __getitem__(self, block: str) -> slice:
+        return self._slices[block]
+
+    def __contains__(self, block: str) -> bool:
+        return block in self._slices
+
+    def feedback_indices(self):
+        """Indices of the states reset to zero after feedback into the INS."""
+        return [i for b in self.blocks if b in FEEDBACK_BLOCKS
+                for i in range(self._slices[b].start, self._slices[b].stop)]
+
+    def names(self) -> list[str]:
+        """One label per state, e.g. ``dv[1]``."""
+        return [f"{b}[{i}]" for b in self.blocks for i in range(BLOCK_SIZES[b])]

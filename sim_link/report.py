@@ -1,0 +1,173 @@
+"""Monte Carlo report: table.json (SPEC §4.5), table.md beside the paper's numbers, and
+plots in the style of the paper's Fig. 2. Axes of every table: x = N, y = Up, z = E."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+AXES = "x=north, y=up, z=east"
+PAPER_TABLE1 = {
+    "pos_at_gnss_on_m": {"x": (-2.7, 165.5), "y": (3.8, 40.3), "z": (-8.0, 295.3)},
+    "pos_max_m": {"x": (-1.3, 10.1), "y": (-3.4, 12.1), "z": (-0.4, 13.2)},
+}
+MAX_WINDOW_DELAY_S = 30.0
+
+
+def ned_to_paper(v_ned):
+    """(..., 3) NED -> the paper's normal-earth axes (x = N, y = Up, z = E)."""
+    v = np.asarray(v_ned, dtype=float)
+    return np.stack([v[..., 0], -v[..., 2], v[..., 1]], axis=-1)
+
+
+def signed_max(err, axis=0):
+    """Signed value at the instant of largest magnitude along ``axis`` (NaN ignored)."""
+    a = np.where(np.isfinite(err), err, 0.0)
+    i = np.argmax(np.abs(a), axis=axis)
+    return np.take_along_axis(a, np.expand_dims(i, axis), axis).squeeze(axis)
+
+
+def _row(values_xyz):
+    return {ax: {"mean": float(np.mean(values_xyz[:, i])), "std": float(np.std(values_xyz[:, i]))}
+            for i, ax in enumerate("xyz")}
+
+
+def nees_fraction_inside(nees_tb, dof: int, mask_t):
+    """Share of the times in ``mask_t`` where the run-averaged NEES lies inside the
+    two-sided 95 % chi-square bounds of dof x runs degrees of freedom."""
+    runs = nees_tb.shape[1]
+    lo, hi = chi2.ppf([0.025, 0.975], dof * runs) / runs
+    avg = np.nanmean(nees_tb[mask_t], axis=1)
+    inside = (avg >= lo) & (avg <= hi)
+    return float(np.mean(inside)), float(lo), float(hi), avg
+
+
+def gnss_table(res, scn, fcfg, runs, seed, wall_s):
+    """table.json content for a SINS+GNSS run (Table 1 rows)."""
+    tl = scn.timeline
+    t = res.t_s
+    t_stop = tl.gnss_lost_s if tl.gnss_lost_s is not None else np.inf
+    win = (t >= tl.gnss_on_s + MAX_WINDOW_DELAY_S) & (t <= t_stop)
+    pos_max = signed_max(ned_to_paper(res.pos_err_ned_m[win]), axis=0)
+    vel_max = signed_max(ned_to_paper(res.vel_err_ned_mps[win]), axis=0)
+    tau_end = res.tau_gnss_s[-1]
+    dof = {"pos": 3, "vel": 3 if fcfg.mode == "full" else 2, "att": 3}
+    consistency = {}
+    for k in ("pos", "vel", "att"):
+        if np.isfinite(res.nees[k][win]).any():
+            frac, lo, hi, _ = nees_fraction_inside(res.nees[k], dof[k], win)
+            consistency[k] = {"fraction_inside_95": frac, "bounds": [lo, hi], "dof": dof[k]}
+    return {
+        "scenario": scn.name, "config": fcfg.mode, "runs": runs, "seed": seed,
+        "wall_s": round(wall_s, 2), "axes": AXES,
+        "max_window": f"from {tl.gnss_on_s + MAX_WINDOW_DELAY_S:.0f} s (GNSS-on + "
+                      f"{MAX_WINDOW_DELAY_S:.0f} s) to {min(t_stop, t[-1]):.0f} s",
+        "rows": {"pos_at_gnss_on_m": _row(ned_to_paper(res.pos_at_gnss_on_m)),
+                 "pos_max_m": _row(pos_max), "vel_max_mps": _row(vel_max)},
+        "paper": {r: {ax: {"mean": m, "std": s} for ax, (m, s) in v.items()}
+                  for r, v in PAPER_TABLE1.items()},
+        "estimates": {"tau_gnss_s": {"mean": float(np.mean(tau_end)),
+                                     "std": float(np.std(tau_end)),
+                                     "truth": scn.gnss.vel_latency_s}},
+        "consistency_nees": consistency,
+        "gate_rejections_per_run": float(np.mean(res.gate_rejected)),
+    }
+
+
+def table_markdown(tables: list[dict]) -> str:
+    """Our rows beside the paper's, one block per configuration."""
+    lines = []
+    for tab in tables:
+        lines.append(f"### {tab['scenario']} — `{tab['config']}` configuration, "
+                     f"{tab['runs']} runs, {tab['wall_s']:.1f} s wall")
+        lines.append(f"Axes: {tab['axes']}. Max window: {tab.get('max_window', '')}.\n")
+        lines.append("| row | source | x MO | x SKO | y MO | y SKO | z MO | z SKO |")
+        lines.append("|---|---|---|---|---|---|---|---|")
+        for row, val in tab["rows"].items():
+            for src, v in (("KNS", val), ("paper", tab["paper"].get(row))):
+                if v is None:
+                    continue
+                cells = " | ".join(f"{v[a]['mean']:.2f} | {v[a]['std']:.2f}" for a in "xyz")
+                lines.append(f"| {row} | {src} | {cells} |")
+        for name, e in tab["estimates"].items():
+            lines.append(f"\n{name}: mean {e['mean']:.4f}, SKO {e['std']:.4f}, truth {e['truth']}")
+        for k, c in tab.get("consistency_nees", {}).items():
+            lines.append(f"NEES {k} ({c['dof']} dof): run-average inside the 95 % bounds "
+                         f"[{c['bounds'][0]:.2f}, {c['bounds'][1]:.2f}] for "
+                         f"{100 * c['fraction_inside_95']:.0f} % of the window")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_plots(res, scn, out_dir: Path, tag: str) -> list[Path]:
+    """Fig. 2 style: errors vs time with the ±1σ envelope over the runs and the filter's
+    own ±1σ; the latency estimate; the run-averaged NEES."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = res.t_s
+    panels = [("position error, m", ned_to_paper(res.pos_err_ned_m),
+               ned_to_paper(res.pos_sigma_m), 1.0),
+              ("velocity error, m/s", ned_to_paper(res.vel_err_ned_mps),
+               ned_to_paper(res.vel_sigma_mps), 1.0),
+              ("attitude error, arcmin", ned_to_paper(res.att_err_rad),
+               ned_to_paper(res.att_sigma_rad), 180 / np.pi * 60)]
+    fig, axs = plt.subplots(4, 3, figsize=(15, 12), sharex=True)
+    for r, (label, err, sig, k) in enumerate(panels):
+        for c, ax_name in enumerate("xyz"):
+            a = axs[r, c]
+            e = err[..., c] * k
+            m, s = np.nanmean(e, axis=1), np.nanstd(e, axis=1)
+            fs = np.abs(np.nanmean(np.abs(sig[..., c]), axis=1)) * k
+            for i in range(min(5, e.shape[1])):
+                a.plot(t, e[:, i], lw=0.4, color="0.7")
+            a.plot(t, m, color="C0", label="mean over runs")
+            a.fill_between(t, m - s, m + s, color="C0", alpha=0.25, label="±1σ over runs")
+            a.plot(t, fs, "C3--", lw=1, label="filter ±1σ")
+            a.plot(t, -fs, "C3--", lw=1)
+            a.axvline(scn.timeline.gnss_on_s, color="k", lw=0.5)
+            a.set_title(f"{label} — {ax_name}")
+            a.set_ylim(*np.nanpercentile(np.concatenate([m - 3 * s, m + 3 * s]), [1, 99]))
+    axs[0, 0].legend(fontsize=7)
+    tau = res.tau_gnss_s
+    a = axs[3, 0]
+    m, s = np.nanmean(tau, axis=1), np.nanstd(tau, axis=1)
+    a.plot(t, m, label="tau_gnss estimate (mean)")
+    a.fill_between(t, m - s, m + s, alpha=0.3, label="±1σ")
+    a.axhline(scn.gnss.vel_latency_s, color="k", ls=":", label="truth")
+    a.set_title("GNSS velocity latency, s")
+    a.legend(fontsize=7)
+    for c, k in enumerate(("pos", "att"), start=1):
+        a = axs[3, c]
+        avg = np.nanmean(res.nees[k], axis=1)
+        a.semilogy(t, avg, label=f"NEES {k}, run average")
+        a.axhline(3, color="k", ls=":", label="dof = 3")
+        a.set_title(f"NEES {k}")
+        a.legend(fontsize=7)
+    for a in axs[3]:
+        a.set_xlabel("time, s")
+    fig.suptitle(f"{scn.name} / {tag}: {res.pos_err_ned_m.shape[1]} runs "
+                 f"(axes x = N, y = Up, z = E)")
+    fig.tight_layout()
+    path = out_dir / f"fig2_{scn.name}_{tag}.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return [path]
+
+
+def write_report(tables, results, scn, out_dir) -> list[Path]:
+    """table.json (the first configuration's table, the others under "configs"),
+    table.md and the plots."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    main = dict(tables[0])
+    main["configs"] = {t["config"]: t for t in tables}
+    (out / "table.json").write_text(json.dumps(main, indent=2))
+    (out / "table.md").write_text(table_markdown(tables))
+    paths = [out / "table.json", out / "table.md"]
+    for tab, res in zip(tables, results):
+        paths += write_plots(res, scn, out, tab["config"])
+    return paths

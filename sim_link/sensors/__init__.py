@@ -1,0 +1,13 @@
+"""Truth sensor error models of the simulation bench (the simulator's truth, not the
+filter's beliefs): IMU, GNSS receiver and RVS, each for a batch of realizations."""
+from .common import epochs
+from .gnss import GnssBatch, GnssErrorConfig, GnssErrorModel, shaping_filter_matrices
+from .imu import ImuErrorConfig, ImuErrorModel, TriadErrors
+from .rvs import FlatTerrain, RvsBatch, RvsErrorConfig, RvsErrorModel, Terrain
+
+__all__ = [
+    "epochs",
+    "GnssBatch", "GnssErrorConfig", "GnssErrorModel", "shaping_filter_matrices",
+    "ImuErrorConfig", "ImuErrorModel", "TriadErrors",
+    "FlatTerrain", "RvsBatch", "RvsErrorConfig", "RvsErrorModel", "Terrain",
+]
