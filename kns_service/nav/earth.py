@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 A_M = 6378137.0                      # semi-major axis
 F = 1.0 / 298.257223563              # flattening
@@ -105,3 +106,20 @@ def position_error_ned_m(lat_rad, lon_rad, h_m, lat_true_rad, lon_true_rad, h_tr
     out[..., 1] = (lon_rad - lon_true_rad) * (r_e + h_true_m) * np.cos(lat_true_rad)
     out[..., 2] = -(h_m - h_true_m)
     return out
+
+
+# Scalar forms of the same formulas, compiled for the mechanization kernel (strapdown.py).
+@njit(cache=True)
+def radii_scalar_m(lat_rad: float):
+    """(R_N, R_E) in m at one latitude; see :func:`radii_m`."""
+    w = 1.0 - E2 * np.sin(lat_rad) ** 2
+    r_e = A_M / np.sqrt(w)
+    return r_e * (1.0 - E2) / w, r_e
+
+
+@njit(cache=True)
+def gravity_scalar_mps2(lat_rad: float, h_m: float) -> float:
+    """Normal gravity magnitude in m/s^2 at one point; see :func:`gravity_mps2`."""
+    s2 = np.sin(lat_rad) ** 2
+    g0 = G_EQUATOR_MPS2 * (1.0 + _K_SOMIGLIANA * s2) / np.sqrt(1.0 - E2 * s2)
+    return g0 * (1.0 - 2.0 / A_M * (1.0 + F + _M - 2.0 * F * s2) * h_m + 3.0 * h_m**2 / A_M**2)

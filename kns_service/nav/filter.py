@@ -93,13 +93,13 @@ class NavFilter:
     """Strapdown INS with a closed-loop error-state Kalman filter for B realizations."""
 
     def __init__(self, cfg: FilterConfig, nav0: NavState, imu_dt_s: float,
-                 history_s: float = 3.0):
+                 t0_s: float = 0.0, history_s: float = 3.0):
         self.cfg = cfg
         self.layout = StateLayout(cfg.blocks())
         self.ins = Strapdown(nav0)
         B = np.shape(nav0.lat_rad)[0]
         self.B = B
-        self.t_s = 0.0
+        self.t_s = float(t0_s)            # time of the INS solution on the fusion timeline
         self.imu_dt_s = imu_dt_s
         self.x = np.zeros((B, self.layout.n))
         self.P = np.broadcast_to(self._initial_P(), (B, self.layout.n, self.layout.n)).copy()

@@ -12,16 +12,18 @@ One step advances attitude, NED velocity and geodetic position over one IMU inte
 * position: trapezoidal in velocity with radii at the mid-interval latitude and height.
 
 Mid-interval quantities are extrapolated from the previous step, so the update stays
-explicit and second order. A leading batch dimension runs many realizations at once.
+explicit and second order. A leading batch dimension runs many realizations at once; the
+loop over them is compiled (numba), so one realization and a batch share one code path.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from . import earth
-from .attitude import cross, quat_mul, quat_normalize, quat_to_dcm, rotvec_to_quat
+from .attitude import cross, quat_to_dcm
 
 
 @dataclass
@@ -51,8 +53,111 @@ class NavState:
                    np.broadcast_to(state.q_nb, (batch, 4)).copy())
 
 
+@njit(cache=True)
+def _cross_into(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(cache=True)
+def _quat_of_rotvec(p0, p1, p2):
+    a2 = p0 * p0 + p1 * p1 + p2 * p2
+    if a2 < 1e-8:
+        c, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
+    else:
+        a = np.sqrt(a2)
+        c, k = np.cos(a / 2.0), np.sin(a / 2.0) / a
+    return c, k * p0, k * p1, k * p2
+
+
+@njit(cache=True)
+def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+@njit(cache=True)
+def _mechanize(lat, lon, h, v, q, dth, dv, dt, prev_dth, prev_dv, prev_dpos, prev_dvn,
+               has_prev, coning, sculling, dv_sf_out):
+    """One interval for every realization, in place (see the module docstring)."""
+    w_e = earth.OMEGA_IE_RADPS
+    for b in range(lat.shape[0]):
+        t0, t1, t2 = dth[b, 0], dth[b, 1], dth[b, 2]
+        u0, u1, u2 = dv[b, 0], dv[b, 1], dv[b, 2]
+        phi0, phi1, phi2 = t0, t1, t2
+        c0, c1, c2 = _cross_into(t0, t1, t2, u0, u1, u2)
+        s0, s1, s2 = u0 + 0.5 * c0, u1 + 0.5 * c1, u2 + 0.5 * c2
+        if has_prev:
+            p0, p1, p2 = prev_dth[b, 0], prev_dth[b, 1], prev_dth[b, 2]
+            if coning:
+                k0, k1, k2 = _cross_into(p0, p1, p2, t0, t1, t2)
+                phi0, phi1, phi2 = t0 + k0 / 12.0, t1 + k1 / 12.0, t2 + k2 / 12.0
+            if sculling:
+                a0, a1, a2 = _cross_into(p0, p1, p2, u0, u1, u2)
+                e0, e1, e2 = _cross_into(prev_dv[b, 0], prev_dv[b, 1], prev_dv[b, 2], t0, t1, t2)
+                s0, s1, s2 = s0 + (a0 + e0) / 12.0, s1 + (a1 + e1) / 12.0, s2 + (a2 + e2) / 12.0
+            lat_m = lat[b] + 0.5 * prev_dpos[b, 0]
+            h_m = h[b] + 0.5 * prev_dpos[b, 1]
+            vm0 = v[b, 0] + 0.5 * prev_dvn[b, 0]
+            vm1 = v[b, 1] + 0.5 * prev_dvn[b, 1]
+            vm2 = v[b, 2] + 0.5 * prev_dvn[b, 2]
+        else:
+            lat_m, h_m = lat[b], h[b]
+            vm0, vm1, vm2 = v[b, 0], v[b, 1], v[b, 2]
+        r_n, r_e = earth.radii_scalar_m(lat_m)
+        sl, cl = np.sin(lat_m), np.cos(lat_m)
+        wie0, wie2 = w_e * cl, -w_e * sl
+        wen0 = vm1 / (r_e + h_m)
+        wen1 = -vm0 / (r_n + h_m)
+        wen2 = -vm1 * sl / cl / (r_e + h_m)
+        z0, z1, z2 = (wie0 + wen0) * dt, wen1 * dt, (wie2 + wen2) * dt
+        # C_nb from q
+        qw, qx, qy, qz = q[b, 0], q[b, 1], q[b, 2], q[b, 3]
+        f0 = ((qw * qw + qx * qx - qy * qy - qz * qz) * s0 + 2 * (qx * qy - qw * qz) * s1
+              + 2 * (qx * qz + qw * qy) * s2)
+        f1 = (2 * (qx * qy + qw * qz) * s0 + (qw * qw - qx * qx + qy * qy - qz * qz) * s1
+              + 2 * (qy * qz - qw * qx) * s2)
+        f2 = (2 * (qx * qz - qw * qy) * s0 + 2 * (qy * qz + qw * qx) * s1
+              + (qw * qw - qx * qx - qy * qy + qz * qz) * s2)
+        r0, r1, r2 = _cross_into(z0, z1, z2, f0, f1, f2)
+        f0, f1, f2 = f0 - 0.5 * r0, f1 - 0.5 * r1, f2 - 0.5 * r2
+        dv_sf_out[b, 0], dv_sf_out[b, 1], dv_sf_out[b, 2] = f0, f1, f2
+        g = earth.gravity_scalar_mps2(lat_m, h_m)
+        co0, co1, co2 = _cross_into(2 * wie0 + wen0, wen1, 2 * wie2 + wen2, vm0, vm1, vm2)
+        dvn0 = f0 - co0 * dt
+        dvn1 = f1 - co1 * dt
+        dvn2 = f2 + (g - co2) * dt
+        va0, va1, va2 = v[b, 0] + 0.5 * dvn0, v[b, 1] + 0.5 * dvn1, v[b, 2] + 0.5 * dvn2
+        h_new = h[b] - va2 * dt
+        h_mid = 0.5 * (h[b] + h_new)
+        lat_new = lat[b] + va0 / (r_n + h_mid) * dt
+        lat_mid = 0.5 * (lat[b] + lat_new)
+        _, r_e2 = earth.radii_scalar_m(lat_mid)
+        lon[b] += va1 / ((r_e2 + h_mid) * np.cos(lat_mid)) * dt
+        prev_dpos[b, 0] = lat_new - lat[b]
+        prev_dpos[b, 1] = h_new - h[b]
+        lat[b], h[b] = lat_new, h_new
+        v[b, 0] += dvn0
+        v[b, 1] += dvn1
+        v[b, 2] += dvn2
+        prev_dvn[b, 0], prev_dvn[b, 1], prev_dvn[b, 2] = dvn0, dvn1, dvn2
+        # q <- q(-zeta) * q * q(phi)
+        a = _quat_of_rotvec(-z0, -z1, -z2)
+        bq = _quat_of_rotvec(phi0, phi1, phi2)
+        m = _qmul(qw, qx, qy, qz, bq[0], bq[1], bq[2], bq[3])
+        r = _qmul(a[0], a[1], a[2], a[3], m[0], m[1], m[2], m[3])
+        nrm = np.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2 + r[3] ** 2)
+        if r[0] < 0.0:
+            nrm = -nrm
+        q[b, 0], q[b, 1], q[b, 2], q[b, 3] = r[0] / nrm, r[1] / nrm, r[2] / nrm, r[3] / nrm
+        prev_dth[b, 0], prev_dth[b, 1], prev_dth[b, 2] = t0, t1, t2
+        prev_dv[b, 0], prev_dv[b, 1], prev_dv[b, 2] = u0, u1, u2
+
+
 class Strapdown:
-    """Strapdown integrator holding the previous increments for the two-sample corrections.
+    """Strapdown integrator holding the previous increments for the two-sample corrections
+    (a compiled kernel loops over the realizations).
 
     ``coning=False`` / ``sculling=False`` switch the corrections off (for tests that show
     what they buy).
@@ -62,66 +167,39 @@ class Strapdown:
         self.state = state.copy()
         self.coning = coning
         self.sculling = sculling
-        self._dtheta_prev = None
-        self._dv_prev = None
-        self._dlat_prev = None   # last step's position/velocity change, for mid-interval
-        self._dh_prev = None     # extrapolation
-        self._dvn_prev = None
-        self.last_dv_sf_n = None
+        self._shape = np.shape(self.state.lat_rad)
+        B = int(np.prod(self._shape))
+        self._prev_dth = np.zeros((B, 3))
+        self._prev_dv = np.zeros((B, 3))
+        self._prev_dpos = np.zeros((B, 2))     # last step's (lat, h) change, for mid-interval
+        self._prev_dvn = np.zeros((B, 3))      # last step's NED velocity change
+        self._has_prev = False
+        self.last_dv_sf_n = np.zeros(self._shape + (3,))   # specific-force increment in n
 
     def reset_history(self) -> None:
-        """Forget the previous interval (after a gap in the IMU stream)."""
-        self._dtheta_prev = self._dv_prev = None
-        self._dlat_prev = self._dh_prev = self._dvn_prev = None
+        """Forget the previous interval (after a gap in the IMU stream or a reset)."""
+        self._has_prev = False
 
     def step(self, dtheta_b_rad, dv_b_mps, dt_s) -> NavState:
         """Advance the state by one IMU interval of ``dt_s`` seconds with increments
         ``dtheta_b_rad`` (rad) and ``dv_b_mps`` (m/s) in the body frame."""
-        s = self.state
-        dth = np.asarray(dtheta_b_rad, dtype=float)
-        dv = np.asarray(dv_b_mps, dtype=float)
-        first = self._dtheta_prev is None
-
-        phi_b = body_rotation_vector(dth, None if first or not self.coning else self._dtheta_prev)
-        dv_b = dv + 0.5 * cross(dth, dv)
-        if not first and self.sculling:
-            dv_b = dv_b + (cross(self._dtheta_prev, dv) + cross(self._dv_prev, dth)) / 12.0
-
-        # mid-interval position and velocity, extrapolated from the previous step
-        if first:
-            lat_m, h_m, v_m = s.lat_rad, s.h_m, s.v_n_mps
-        else:
-            lat_m = s.lat_rad + 0.5 * self._dlat_prev
-            h_m = s.h_m + 0.5 * self._dh_prev
-            v_m = s.v_n_mps + 0.5 * self._dvn_prev
-        w_ie = earth.omega_ie_n(lat_m)
-        w_en = earth.omega_en_n(lat_m, h_m, v_m)
-        zeta_n = (w_ie + w_en) * dt_s
-
-        C_nb = quat_to_dcm(s.q_nb)
-        dv_sf_n = np.einsum("...ij,...j->...i", C_nb, dv_b)
-        dv_sf_n = dv_sf_n - 0.5 * cross(zeta_n, dv_sf_n)
-        self.last_dv_sf_n = dv_sf_n            # specific-force increment in n, for users
-        g_n = earth.gravity_n(lat_m, h_m)
-        dv_n = dv_sf_n + (g_n - cross(2.0 * w_ie + w_en, v_m)) * dt_s
-        v_new = s.v_n_mps + dv_n
-
-        v_avg = s.v_n_mps + 0.5 * dv_n
-        h_new = s.h_m - v_avg[..., 2] * dt_s
-        h_mid = 0.5 * (s.h_m + h_new)
-        r_n, _ = earth.radii_m(lat_m)
-        lat_new = s.lat_rad + v_avg[..., 0] / (r_n + h_mid) * dt_s
-        lat_mid = 0.5 * (s.lat_rad + lat_new)
-        _, r_e = earth.radii_m(lat_mid)
-        lon_new = s.lon_rad + v_avg[..., 1] / ((r_e + h_mid) * np.cos(lat_mid)) * dt_s
-
-        q_new = quat_mul(quat_mul(rotvec_to_quat(-zeta_n), s.q_nb), rotvec_to_quat(phi_b))
-
-        self._dlat_prev = lat_new - s.lat_rad
-        self._dh_prev = h_new - s.h_m
-        self._dvn_prev = dv_n
-        self._dtheta_prev, self._dv_prev = dth, dv
-        self.state = NavState(lat_new, lon_new, h_new, v_new, quat_normalize(q_new))
+        s, shp = self.state, self._shape
+        B = self._prev_dth.shape[0]
+        lat = np.array(s.lat_rad, dtype=float).reshape(B)
+        lon = np.array(s.lon_rad, dtype=float).reshape(B)
+        h = np.array(s.h_m, dtype=float).reshape(B)
+        v = np.array(s.v_n_mps, dtype=float).reshape(B, 3)
+        q = np.array(s.q_nb, dtype=float).reshape(B, 4)
+        dth = np.ascontiguousarray(np.broadcast_to(dtheta_b_rad, shp + (3,)), float).reshape(B, 3)
+        dv = np.ascontiguousarray(np.broadcast_to(dv_b_mps, shp + (3,)), float).reshape(B, 3)
+        dv_sf = np.empty((B, 3))
+        _mechanize(lat, lon, h, v, q, dth, dv, float(dt_s), self._prev_dth, self._prev_dv,
+                   self._prev_dpos, self._prev_dvn, self._has_prev, self.coning,
+                   self.sculling, dv_sf)
+        self._has_prev = True
+        self.last_dv_sf_n = dv_sf.reshape(shp + (3,))
+        self.state = NavState(lat.reshape(shp), lon.reshape(shp), h.reshape(shp),
+                              v.reshape(shp + (3,)), q.reshape(shp + (4,)))
         return self.state
 
 

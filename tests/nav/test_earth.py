@@ -45,3 +45,11 @@ def test_ned_offset_matches_small_offset_error():
     assert np.allclose(d, [100.0, 50.0, -10.0], atol=0.01)
     e = earth.position_error_ned_m(lat, lon, h0 + 10.0, lat0, lon0, h0)
     assert np.allclose(e, [100.0, 50.0, -10.0], atol=1e-6)
+
+
+def test_scalar_kernels_match_vectorized():
+    lat = np.radians(np.linspace(-85, 85, 7))
+    for la in lat:
+        assert np.allclose(earth.radii_scalar_m(la), earth.radii_m(la), rtol=1e-15)
+        assert np.isclose(earth.gravity_scalar_mps2(la, 1234.0), earth.gravity_mps2(la, 1234.0),
+                          rtol=1e-15)

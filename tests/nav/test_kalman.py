@@ -1,0 +1,65 @@
+"""Kalman engine against filterpy as an oracle; gating and covariance guards."""
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from kns_service.nav.kalman import chi2_gate, discretize, guard_covariance, predict, update
+
+
+def _random_spd(rng, n):
+    A = rng.normal(size=(n, n))
+    return A @ A.T + n * np.eye(n)
+
+
+def test_predict_update_match_filterpy(rng):
+    B, n, m = 5, 6, 3
+    for trial in range(10):
+        F = np.stack([np.eye(n) + 0.1 * rng.normal(size=(n, n)) for _ in range(B)])
+        Q = _random_spd(rng, n) * 0.01
+        H = rng.normal(size=(B, m, n))
+        R = _random_spd(rng, m)
+        x = rng.normal(size=(B, n))
+        P = np.stack([_random_spd(rng, n) for _ in range(B)])
+        z = rng.normal(size=(B, m))
+        xp, Pp = predict(x, P, F, Q)
+        innov = z - np.einsum("bij,bj->bi", H, xp)
+        xu, Pu, nis, acc = update(xp, Pp, innov, H, R)
+        assert acc.all()
+        for b in range(B):
+            kf = KalmanFilter(dim_x=n, dim_z=m)
+            kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = x[b].copy(), P[b].copy(), F[b], Q, H[b], R
+            kf.predict()
+            assert np.allclose(kf.x, xp[b]) and np.allclose(kf.P, Pp[b])
+            kf.update(z[b])
+            assert np.allclose(kf.x, xu[b], atol=1e-10)
+            assert np.allclose(kf.P, Pu[b], atol=1e-10)
+            assert np.isclose(nis[b], kf.y @ np.linalg.solve(kf.S, kf.y))
+
+
+def test_gate_rejects_and_mask_skips(rng):
+    n, m = 4, 2
+    P = np.broadcast_to(np.eye(n), (3, n, n)).copy()
+    H = np.broadcast_to(np.eye(m, n), (3, m, n)).copy()
+    R = np.eye(m)
+    x = np.zeros((3, n))
+    innov = np.array([[0.5, -0.5], [50.0, 0.0], [0.1, 0.1]])
+    gate = chi2_gate(m, 0.9999)
+    x2, P2, nis, acc = update(x, P, innov, H, R, gate, mask=np.array([True, True, False]))
+    assert acc.tolist() == [True, False, False]
+    assert np.all(x2[1:] == 0) and np.all(P2[1:] == P[1:])
+    assert nis[1] > gate > nis[0]
+
+
+def test_discretize_against_matrix_exponential(rng):
+    from scipy.linalg import expm
+    F = 0.05 * rng.normal(size=(1, 5, 5))
+    Phi, Qd = discretize(F, np.full(5, 2.0), 0.1)
+    assert np.allclose(Phi[0], expm(F[0] * 0.1), atol=1e-6)
+    assert np.allclose(Qd, np.eye(5) * 0.2)
+
+
+def test_guard_lifts_indefinite_covariance():
+    P = np.array([[[1.0, 2.0], [2.0, 1.0]], [[1.0, 0.0], [0.0, 2.0]]])
+    P[0, 0, 0] = -1e-3
+    G = guard_covariance(P.copy())
+    assert np.all(np.linalg.eigvalsh(G) > 0)
+    assert np.allclose(G[1], [[1, 0], [0, 2]])
