@@ -8,7 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kns_service.aiding.gnss import GnssEpoch, position_measurement, velocity_measurement
+from kns_service.aiding.gnss import GnssEpoch
+from kns_service.aiding.gnss_control import GnssControl
 from kns_service.nav import earth
 from kns_service.nav.alignment import gyrocompass, level
 from kns_service.nav.attitude import attitude_error_psi, euler_to_quat, quat_to_dcm
@@ -37,6 +38,8 @@ class BatchResult:
     tau_gnss_s: np.ndarray          # (R, B)
     pos_at_gnss_on_m: np.ndarray    # (B, 3)
     gate_rejected: np.ndarray       # (B,)
+    rejected_by: dict               # measurement name -> (B,) gate rejections
+    gnss_resets: np.ndarray         # (B,) re-acquisitions after repeated rejections
 
 
 def _align(scn: Scenario, traj, imu: ImuErrorModel, rng, B: int) -> NavState:
@@ -81,6 +84,20 @@ def _nees(err, P, layout, block):
     return np.einsum("bi,bij,bj->b", e, np.linalg.inv(P[:, sl, sl]), e)
 
 
+def _apply_gnss_faults(gb, faults) -> None:
+    """Add the scripted position offsets to the GNSS output, in place."""
+    for fault in faults:
+        inside = (gb.t_s >= fault.start_s) & (gb.t_s < fault.start_s + fault.duration_s)
+        if not inside.any():
+            continue
+        d = np.asarray(fault.pos_offset_ned_m)
+        r_n, r_e = earth.radii_m(gb.lat_rad[inside])
+        gb.lat_rad[inside] += d[0] / (r_n + gb.h_m[inside])
+        gb.lon_rad[inside] += d[1] / ((r_e + gb.h_m[inside]) * np.cos(gb.lat_rad[inside]))
+        gb.h_m[inside] -= d[2]
+        gb.pos_err_ned_m[inside] += d
+
+
 def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None) -> BatchResult:
     """Fly ``batch`` realizations of the scenario through the filter."""
     rng = np.random.default_rng(seed)
@@ -98,6 +115,7 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
     if tl.gnss_lost_s is not None:
         gnss_t = gnss_t[gnss_t < tl.gnss_lost_s]
     gb = gnss.measure(traj, gnss_t)
+    _apply_gnss_faults(gb, tl.gnss_fault)
     gnss_step = {int(round(tj * rate)): j for j, tj in enumerate(gnss_t)}
     rec_every = int(round(RECORD_DT_S * rate))
     rec_steps = np.arange(rec_every, n_steps + 1, rec_every)
@@ -110,6 +128,7 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
     tau = np.full((R, batch), np.nan, f32)
     pos_on = np.full((batch, 3), np.nan)
     filt = NavFilter(fcfg, nav0, dt)
+    control = GnssControl(fcfg, batch)
     L = filt.layout
     vel_block = "dv" if "dv" in L else "dv_h"
     r = 0
@@ -129,22 +148,8 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
                     st = traj.state_at(np.array([gnss_t[j]]))
                     pos_on = earth.position_error_ned_m(s.lat_rad, s.lon_rad, s.h_m,
                                                         st.lat_rad, st.lon_rad, st.h_m)
-                    _, a_n, _ = filt.history_at(np.full(batch, gnss_t[j]))
-                    v_now = ep.v_n_mps + a_n * filt.est.tau_gnss_s[:, None]
-                    sp = np.stack([ep.sigma_h_m, ep.sigma_h_m, ep.sigma_v_m], -1)
-                    filt.reset_position_velocity(ep.lat_rad, ep.lon_rad, ep.h_m, v_now,
-                                                 fcfg.gnss_pos_white_sigma_m
-                                                 if "gnss_pb" in L else sp,
-                                                 np.full(3, 0.1), mask=ep.valid)
                     gnss_started = True
-                else:
-                    if fcfg.gnss_use_position and "dr" in L:
-                        z, H, Rm = position_measurement(filt, L, ep, fcfg.gnss_pos_white_sigma_m,
-                                                        "gnss_pb" not in L)
-                        filt.apply_update("gnss_pos", z, H, Rm, mask=ep.valid)
-                    z, H, Rm = velocity_measurement(filt, L, ep, fcfg.gnss_vel_sigma_mps,
-                                                    fcfg.gnss_use_vertical_velocity)
-                    filt.apply_update("gnss_vel", z, H, Rm, mask=ep.valid)
+                control.handle(filt, ep)
                 s = filt.ins.state
             if r < R and step == rec_steps[r]:
                 i = r
@@ -166,7 +171,10 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
             progress.put(k1 - k0)
     return BatchResult(t[rec_steps], out["pos"], out["vel"], out["att"], out["spos"],
                        out["svel"], out["satt"], nees, tau, pos_on,
-                       filt.counters["gate_rejected"])
+                       filt.counters["gate_rejected"],
+                       {k[: -len("_rejected")]: v for k, v in filt.counters.items()
+                        if k.endswith("_rejected") and k != "gate_rejected"},
+                       control.resets)
 
 
 def _worker(args):
@@ -182,7 +190,10 @@ def _concat(results: list[BatchResult]) -> BatchResult:
                        cat("att_sigma_rad", 1),
                        {k: np.concatenate([r.nees[k] for r in results], 1) for k in first.nees},
                        cat("tau_gnss_s", 1), cat("pos_at_gnss_on_m", 0),
-                       cat("gate_rejected", 0))
+                       cat("gate_rejected", 0),
+                       {k: np.concatenate([r.rejected_by[k] for r in results])
+                        for k in first.rejected_by},
+                       cat("gnss_resets", 0))
 
 
 def run_montecarlo(scn: Scenario, fcfg: FilterConfig, runs: int, seed: int = 1,

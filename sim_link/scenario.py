@@ -22,6 +22,15 @@ class Outage:
 
 
 @dataclass(frozen=True)
+class GnssFault:
+    """A scripted GNSS position offset (a jump, spoofing-like) added to every realization."""
+
+    start_s: float = param(min=0.0, unit="s")
+    duration_s: float = param(min=0.0, unit="s")
+    pos_offset_ned_m: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="m")
+
+
+@dataclass(frozen=True)
 class Timeline:
     """When each aiding source is available, in seconds from the start of the trajectory."""
 
@@ -30,6 +39,7 @@ class Timeline:
     gnss_lost_s: float | None = param(None, min=0.0, unit="s", doc="GNSS lost for good")
     gnss_outage: tuple[Outage, ...] = param(default_factory=tuple)
     rvs_on_s: float | None = param(None, min=0.0, unit="s", doc="RVS available from")
+    gnss_fault: tuple[GnssFault, ...] = param(default_factory=tuple)
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,9 @@ def position_measurement(nav, layout, epoch: GnssEpoch, white_sigma_m: float,
 
 
 def velocity_measurement(nav, layout, epoch: GnssEpoch, sigma_mps: float, vertical: bool):
-    """(innovation (B,m), H (B,m,n), R (B,m,m)) of the GNSS velocity, m = 3 or 2."""
+    """(innovation (B,m), H (B,m,n), R (B,m,m)) of the GNSS velocity, m = 3 or 2. With a
+    systematic-error state the white part is ``sigma_mps``; without it the receiver's
+    reported sigma (when there is one) is the measurement noise."""
     tau = nav.est.tau_gnss_s
     v_ins, a_n, f_n = nav.history_at(epoch.t_s - tau)
     axes = [0, 1, 2] if (vertical and epoch.has_vertical_velocity) else [0, 1]
@@ -77,7 +79,8 @@ def velocity_measurement(nav, layout, epoch: GnssEpoch, sigma_mps: float, vertic
         H[:, :, layout["tau_gnss"].start] = a_n[:, axes]
     if "gnss_vb" in layout:
         H[:, :, layout["gnss_vb"]] = -np.eye(3)[axes]
-    sig = np.full(B, sigma_mps) if epoch.sigma_vel_mps is None else epoch.sigma_vel_mps
+    use_reported = "gnss_vb" not in layout and epoch.sigma_vel_mps is not None
+    sig = epoch.sigma_vel_mps if use_reported else np.full(B, sigma_mps)
     R = np.zeros((B, m, m))
     R[:, np.arange(m), np.arange(m)] = (sig**2)[:, None]
     return z, H, R

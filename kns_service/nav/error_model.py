@@ -28,12 +28,15 @@ from .state_layout import StateLayout
 class ErrorModelConfig:
     """The filter's belief about the sensors (not the simulator's truth)."""
 
-    vrw_mps_per_sqrt_s: float = param(2e-4, min=0.0, unit="m/s/sqrt(s)", doc="accel white noise")
-    arw_rad_per_sqrt_s: float = param(6e-6, min=0.0, unit="rad/sqrt(s)", doc="gyro white noise")
+    vrw_mps_per_sqrt_s: float = param(5e-4, min=0.0, unit="m/s/sqrt(s)", doc="accel white noise")
+    arw_rad_per_sqrt_s: float = param(3e-6, min=0.0, unit="rad/sqrt(s)", doc="gyro white noise")
     gyro_bias_sigma_radps: float = param(5e-7, min=0.0, unit="rad/s")
     gyro_bias_tau_s: float = param(3600.0, min=1.0, unit="s")
     accel_bias_sigma_mps2: float = param(3e-3, min=0.0, unit="m/s^2")
     accel_bias_tau_s: float = param(3600.0, min=1.0, unit="s")
+    gyro_rate_psd_s: float = param(5e-8, min=0.0, unit="rad^2/s per (rad/s)^2",
+                                   doc="attitude noise per squared body rate: unmodelled "
+                                       "gyro scale-factor and misalignment errors in turns")
     gyro_scale_sigma: float = param(1e-4, min=0.0)
     accel_scale_sigma: float = param(3e-4, min=0.0)
     gnss_pos_sys_h_sigma_m: float = param(1.0, min=0.0, unit="m")
@@ -61,10 +64,11 @@ def _omega_en_dv(lat_rad, h_m):
 
 def continuous_F(layout: StateLayout, cfg: ErrorModelConfig, C_nb, f_b, omega_ib_b,
                  lat_rad, h_m, v_n):
-    """F (B, n, n) at the current solution; f_b (m/s^2) and omega_ib_b (rad/s) are the
-    compensated sensor outputs averaged over the propagation interval."""
+    """F of the INS blocks, (B, n_ins, n_ins), at the current solution; f_b (m/s^2) and
+    omega_ib_b (rad/s) are the compensated sensor outputs averaged over the propagation
+    interval. The other blocks have the constant transition of :func:`static_transition`."""
     B = C_nb.shape[0]
-    F = np.zeros((B, layout.n, layout.n))
+    F = np.zeros((B, layout.n_ins, layout.n_ins))
     f_n = np.einsum("bij,bj->bi", C_nb, f_b)
     Ff = skew(f_n)
     if "dv_h" in layout:                                     # the paper's reduced filter
@@ -96,14 +100,23 @@ def continuous_F(layout: StateLayout, cfg: ErrorModelConfig, C_nb, f_b, omega_ib
             F[:, dv, layout["sa"]] = C_nb * f_b[:, None, :]
         if "sg" in layout:
             F[:, psi, layout["sg"]] = -C_nb * omega_ib_b[:, None, :]
+    return F
+
+
+def static_transition(layout: StateLayout, cfg: ErrorModelConfig, dt_s: float):
+    """Exact transition (n - n_ins, n - n_ins) of the blocks with constant dynamics:
+    identity for random constants, exp(A dt) of the GNSS shaping filter per axis."""
+    from scipy.linalg import expm
+
+    m = layout.n - layout.n_ins
+    Phi = np.eye(m)
     if "gnss_pc" in layout:
         beta = 1.0 / cfg.gnss_pos_corr_tau_s
-        s = layout["gnss_pc"].start
+        blk = expm(np.array([[0.0, 1.0], [-beta**2, -2.0 * beta]]) * dt_s)
+        s = layout["gnss_pc"].start - layout.n_ins
         for a in range(3):
-            F[:, s + 2 * a, s + 2 * a + 1] = 1.0
-            F[:, s + 2 * a + 1, s + 2 * a] = -beta**2
-            F[:, s + 2 * a + 1, s + 2 * a + 1] = -2.0 * beta
-    return F
+            Phi[s + 2 * a:s + 2 * a + 2, s + 2 * a:s + 2 * a + 2] = blk
+    return Phi
 
 
 def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):

@@ -15,8 +15,8 @@ import numpy as np
 from ..configschema import param
 from . import earth
 from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
-from .error_model import ErrorModelConfig, continuous_F, noise_psd
-from .kalman import chi2_gate, discretize, guard_covariance, predict, update
+from .error_model import ErrorModelConfig, continuous_F, noise_psd, static_transition
+from .kalman import chi2_gate, discretize, guard_covariance, predict_blocks, update
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
 
@@ -43,9 +43,12 @@ class FilterConfig:
     mode: str = param("full", choices=("paper", "full"))
     scale_factors: bool = param(False, doc="add gyro/accel scale-factor states (full only)")
     cov_rate_hz: float = param(10.0, min=1.0, max=200.0, unit="Hz")
-    gate_probability: float = param(0.9999, min=0.5, max=1.0 - 1e-12)
+    gate_probability: float = param(0.9999, min=0.5, max=1.0,
+                                    doc="chi-square innovation gate; 1 = no gate")
     gnss_vel_latency_s: float = param(1.0, min=0.0, max=3.0, unit="s",
                                       doc="nominal latency compensated from INS history")
+    gnss_heading_alignment: bool = param(True, doc="at acquisition, heading from GNSS "
+                                         "velocity against the INS velocity")
     gnss_use_position: bool = param(True)
     gnss_use_vertical_velocity: bool = param(True)
     gnss_pos_white_sigma_m: float = param(0.2, min=0.01, unit="m")
@@ -63,6 +66,7 @@ class FilterConfig:
     def paper(cls) -> "FilterConfig":
         """The paper's reduced SINS+GNSS filter (SPEC §1.4)."""
         return cls(mode="paper", gnss_vel_latency_s=0.0, gnss_use_position=False,
+                   gnss_heading_alignment=False, gate_probability=1.0,
                    gnss_use_vertical_velocity=False, initial=InitialSigma(tau_gnss_s=1.0))
 
 
@@ -108,6 +112,7 @@ class NavFilter:
                                    np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s))
         self._feedback_idx = self.layout.feedback_indices()
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
+        self._static_phi = {}                 # interval -> constant transition
         self._acc_t = 0.0
         self._acc_dth = np.zeros((B, 3))
         self._acc_dv = np.zeros((B, 3))
@@ -156,8 +161,16 @@ class NavFilter:
         w_b = self._acc_dth / T
         F = continuous_F(self.layout, self.cfg.model, quat_to_dcm(s.q_nb), f_b, w_b,
                          s.lat_rad, s.h_m, s.v_n_mps)
-        Phi, Qd = discretize(F, self.q_psd, T)
-        self.x, self.P = predict(self.x, self.P, Phi, Qd)
+        Phi, _ = discretize(F, self.q_psd[: self.layout.n_ins], T)
+        key = round(T, 9)
+        if key not in self._static_phi:
+            self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
+        q = self.q_psd
+        if "psi" in self.layout and self.cfg.model.gyro_rate_psd_s > 0.0:
+            q = np.broadcast_to(q, (self.B, self.layout.n)).copy()
+            q[:, self.layout["psi"]] += (self.cfg.model.gyro_rate_psd_s
+                                         * np.sum(w_b * w_b, axis=-1))[:, None]
+        self.x, self.P = predict_blocks(self.x, self.P, Phi, self._static_phi[key], q, T)
         self._acc_t = 0.0
         self._acc_dth[:] = 0.0
         self._acc_dv[:] = 0.0
@@ -215,6 +228,8 @@ class NavFilter:
         considered = np.ones(self.B, bool) if mask is None else mask
         rejected = considered & ~acc
         self.counters["gate_rejected"] += rejected
+        per_source = self.counters.setdefault(f"{name}_rejected", np.zeros(self.B, int))
+        per_source += rejected
         self.counters["updates"] += acc
         self.feedback()
         return UpdateStatus(name, innov, nis, acc, rejected)
@@ -253,6 +268,16 @@ class NavFilter:
             if name in L:
                 e.extra[name] = e.extra.get(name, 0.0) + x[:, L[name]]
         x[:, self._feedback_idx] = 0.0
+
+    def reset_states(self, block: str, index: int, sigma, mask) -> None:
+        """Set one state's variance to sigma^2 (per realization) and clear its
+        correlations, for the realizations in ``mask`` (after an external alignment)."""
+        i = self.layout[block].start + index
+        P = self.P[mask]
+        P[:, i, :] = 0.0
+        P[:, :, i] = 0.0
+        P[:, i, i] = np.broadcast_to(np.asarray(sigma, float) ** 2, mask.shape)[mask]
+        self.P[mask] = P
 
     def reset_position_velocity(self, lat_rad, lon_rad, h_m, v_n_mps, sigma_pos_ned_m,
                                 sigma_vel_mps, mask=None) -> None:

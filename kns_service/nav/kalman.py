@@ -28,6 +28,28 @@ def predict(x, P, Phi, Qd):
     return x, P
 
 
+def predict_blocks(x, P, Phi_ins, Phi_static, q_psd, dt_s):
+    """Same as :func:`predict` for a block-diagonal transition diag(Phi_ins (B, m, m),
+    Phi_static (r, r)), with Qd = diag(q_psd) dt, q_psd (n,) or (B, n); P is updated in
+    place."""
+    m = Phi_ins.shape[-1]
+    PhiT = np.ascontiguousarray(np.swapaxes(Phi_ins, -1, -2))
+    P_ii = P[:, :m, :m]
+    P_ir = P[:, :m, m:]
+    P_rr = P[:, m:, m:]
+    new_ii = (Phi_ins @ P_ii) @ PhiT
+    new_ir = (Phi_ins @ P_ir) @ Phi_static.T
+    new_rr = (Phi_static @ P_rr) @ Phi_static.T
+    P[:, :m, :m] = new_ii
+    P[:, :m, m:] = new_ir
+    P[:, m:, :m] = np.swapaxes(new_ir, -1, -2)
+    P[:, m:, m:] = new_rr
+    idx = np.arange(P.shape[-1])
+    P[:, idx, idx] += q_psd * dt_s
+    x = np.concatenate([(Phi_ins @ x[:, :m, None])[..., 0], x[:, m:] @ Phi_static.T], axis=1)
+    return x, P
+
+
 def symmetrize(P):
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 

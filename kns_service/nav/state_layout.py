@@ -24,6 +24,10 @@ BLOCK_SIZES = {"dr": 3, "dv": 3, "dv_h": 2, "psi": 3, "bg": 3, "ba": 3, "sg": 3,
                "tau_gnss": 1, "gnss_pb": 3, "gnss_pc": 6, "gnss_vb": 3, "gamma": 3,
                "tau_rvs": 1, "k_rvs": 1}
 
+# Blocks whose dynamics couple through the navigation solution (F varies with it); they
+# come first in a layout. The others have constant dynamics and no coupling to these.
+INS_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa")
+
 # INS error blocks: fed back into the navigation solution and reset after each update.
 FEEDBACK_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "tau_gnss", "gamma",
                    "tau_rvs", "k_rvs")
@@ -39,12 +43,16 @@ class StateLayout:
             raise ValueError(f"unknown state blocks {unknown}; known: {sorted(BLOCK_SIZES)}")
         if "dv" in self.blocks and "dv_h" in self.blocks:
             raise ValueError("state blocks 'dv' and 'dv_h' exclude each other")
+        is_ins = [b in INS_BLOCKS for b in self.blocks]
+        if is_ins != sorted(is_ins, reverse=True):
+            raise ValueError(f"INS blocks {INS_BLOCKS} must come first, got {self.blocks}")
         self._slices = {}
         i = 0
         for b in self.blocks:
             self._slices[b] = slice(i, i + BLOCK_SIZES[b])
             i += BLOCK_SIZES[b]
         self.n = i
+        self.n_ins = sum(BLOCK_SIZES[b] for b in self.blocks if b in INS_BLOCKS)
 
     def __getitem__(self, block: str) -> slice:
         return self._slices[block]

@@ -90,6 +90,7 @@ class TriadErrors:
         self.matrix = np.eye(3) + off
         self.matrix[:, [0, 1, 2], [0, 1, 2]] += self.scale
         self._gm = drift_sigma * rng.standard_normal((batch, 3))   # stationary start
+        self._gm_steps = 0                     # intervals processed, for the drift's hold
         self._rw = np.zeros((batch, 3))
         self._residual = np.zeros((batch, 3))
 
@@ -113,11 +114,24 @@ class TriadErrors:
         b = self._gm.shape[0]
         out = None
         if self._drift_sigma > 0.0:
-            phi = np.exp(-dt_s / self._drift_tau_s)
-            w = self._rng.standard_normal((k, b, 3))
-            gm = lfilter([self._drift_sigma * np.sqrt(1.0 - phi * phi)], [1.0, -phi], w,
-                         axis=0, zi=phi * self._gm[None])[0]
-            self._gm = gm[-1].copy()
+            # The Gauss-Markov drift moves on a coarse step (1 s, or tau / 100 if shorter,
+            # never below dt) and is held in between: exact at those instants and a
+            # negligible change of the increments for correlation times of minutes.
+            hold = max(1, int(round(min(1.0, self._drift_tau_s / 100.0) / dt_s)))
+            g = self._gm_steps + np.arange(k)
+            coarse = g // hold - self._gm_steps // hold      # 0 = the current value
+            n_new = int(coarse[-1]) if k else 0
+            phi = np.exp(-hold * dt_s / self._drift_tau_s)
+            if n_new:
+                w = self._rng.standard_normal((n_new, b, 3))
+                new = lfilter([self._drift_sigma * np.sqrt(1.0 - phi * phi)], [1.0, -phi], w,
+                              axis=0, zi=phi * self._gm[None])[0]
+                values = np.concatenate([self._gm[None], new])
+            else:
+                values = self._gm[None]
+            gm = values[coarse]
+            self._gm = values[-1].copy()
+            self._gm_steps += k
             out = gm
         if self._drift_rw > 0.0:
             w = self._rng.standard_normal((k, b, 3))

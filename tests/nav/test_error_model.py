@@ -63,7 +63,7 @@ def test_F_matches_mechanization_finite_differences(paper_gnss_trajectory, t0):
                 F = continuous_F(LAYOUT, cfg, quat_to_dcm(s.q_nb)[None], dv[k][None] * rate,
                                  dth[k][None] * rate, np.atleast_1d(s.lat_rad),
                                  np.atleast_1d(s.h_m), s.v_n_mps[None])
-                Phi = discretize(F, np.zeros(LAYOUT.n), 1 / rate)[0][0] @ Phi
+                Phi = discretize(F, np.zeros(LAYOUT.n_ins), 1 / rate)[0][0] @ Phi
             sd.step(dth[k] * (1 + sg) + bias_g / rate, dv[k] * (1 + sa) + bias_a / rate,
                     1 / rate)
         return sd.state, Phi

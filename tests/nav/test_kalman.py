@@ -63,3 +63,18 @@ def test_guard_lifts_indefinite_covariance():
     G = guard_covariance(P.copy())
     assert np.all(np.linalg.eigvalsh(G) > 0)
     assert np.allclose(G[1], [[1, 0], [0, 2]])
+
+
+def test_block_predict_equals_dense_predict(rng):
+    from kns_service.nav.kalman import predict_blocks
+    B, m, r = 3, 5, 4
+    Phi_i = np.eye(m) + 0.1 * rng.normal(size=(B, m, m))
+    Phi_r = np.eye(r) + 0.1 * rng.normal(size=(r, r))
+    Phi = np.zeros((B, m + r, m + r))
+    Phi[:, :m, :m], Phi[:, m:, m:] = Phi_i, Phi_r
+    q = rng.random(m + r)
+    P = np.stack([_random_spd(rng, m + r) for _ in range(B)])
+    x = rng.normal(size=(B, m + r))
+    xd, Pd = predict(x, P, Phi, np.diag(q * 0.1))
+    xb, Pb = predict_blocks(x, P.copy(), Phi_i, Phi_r, q, 0.1)
+    assert np.allclose(xd, xb) and np.allclose(Pd, Pb)

@@ -1,0 +1,83 @@
+"""Control of GNSS fusion, apart from its math: when to acquire (reset position and
+velocity to the fix, align heading from velocity), when to fuse, when to re-acquire."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..nav.alignment import heading_from_velocity
+from ..nav.attitude import quat_mul, quat_normalize, rotvec_to_quat, wrap_pi
+from .gnss import GnssEpoch, position_measurement, velocity_measurement
+
+HEADING_ALIGN_MIN_SPEED_MPS = 5.0
+
+
+class GnssControl:
+    """GNSS acquisition and fusion for the B realizations of a NavFilter.
+
+    Acquisition (the first valid fix, or ``reacquire_after`` consecutive rejected epochs):
+    heading from GNSS velocity against the INS velocity (in motion), then position and
+    velocity reset to the fix with the covariance set to match. Each acquisition after the
+    first is a reset, counted in ``resets``."""
+
+    def __init__(self, cfg, batch: int, reacquire_after: int = 10):
+        self.cfg = cfg
+        self.acquired = np.zeros(batch, bool)
+        self.consecutive_rejections = np.zeros(batch, int)
+        self.resets = np.zeros(batch, int)
+        self.reacquire_after = reacquire_after
+
+    def handle(self, filt, ep: GnssEpoch) -> None:
+        """Process one GNSS epoch."""
+        valid = np.asarray(ep.valid, bool)
+        acquire = valid & ~self.acquired
+        again = valid & self.acquired & (self.consecutive_rejections >= self.reacquire_after)
+        fuse = valid & self.acquired & ~again
+        if fuse.any():
+            self._fuse(filt, ep, fuse)
+        if (acquire | again).any():
+            self.resets += again
+            self._acquire(filt, ep, acquire | again)
+
+    def _fuse(self, filt, ep, mask) -> None:
+        cfg, L = self.cfg, filt.layout
+        rejected = np.zeros_like(mask)
+        if cfg.gnss_use_position and "dr" in L:
+            z, H, R = position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m,
+                                           "gnss_pb" not in L)
+            rejected |= filt.apply_update("gnss_pos", z, H, R, mask=mask).rejected_gate
+        z, H, R = velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
+                                       cfg.gnss_use_vertical_velocity)
+        rejected |= filt.apply_update("gnss_vel", z, H, R, mask=mask).rejected_gate
+        self.consecutive_rejections = np.where(mask, np.where(rejected,
+                                               self.consecutive_rejections + 1, 0),
+                                               self.consecutive_rejections)
+
+    def _acquire(self, filt, ep, mask) -> None:
+        cfg, L = self.cfg, filt.layout
+        v_ins, a_n, _ = filt.history_at(np.full(filt.B, ep.t_s) - filt.est.tau_gnss_s)
+        # in-motion heading: the INS velocity is rotated from the true one by the heading
+        # error (dominant before GNSS); rotate the attitude back about the Down axis.
+        psi_gnss = heading_from_velocity(ep.v_n_mps, HEADING_ALIGN_MIN_SPEED_MPS)
+        psi_ins = heading_from_velocity(v_ins, HEADING_ALIGN_MIN_SPEED_MPS)
+        d_psi = np.where(mask & np.isfinite(psi_gnss) & np.isfinite(psi_ins)
+                         & cfg.gnss_heading_alignment, wrap_pi(psi_ins - psi_gnss), 0.0)
+        s = filt.ins.state
+        rot = np.zeros((filt.B, 3))
+        rot[:, 2] = -d_psi
+        s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(rot), s.q_nb))
+        aligned = d_psi != 0.0
+        if aligned.any() and "psi" in L:
+            speed = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
+            sig = np.hypot(3.0 * cfg.gnss_vel_sigma_mps / np.maximum(speed, 1.0),
+                           np.radians(0.2))
+            filt.reset_states("psi", 2, sig, aligned)
+        v_now = ep.v_n_mps + a_n * filt.est.tau_gnss_s[:, None]   # latency-compensated
+        if "gnss_pb" in L:
+            sigma_pos = np.full(3, cfg.gnss_pos_white_sigma_m)
+        else:
+            sv = ep.sigma_v_m if ep.sigma_v_m is not None else 2.0 * ep.sigma_h_m
+            sigma_pos = np.stack([ep.sigma_h_m, ep.sigma_h_m, sv], -1)
+        filt.reset_position_velocity(ep.lat_rad, ep.lon_rad, ep.h_m, v_now, sigma_pos,
+                                     np.full(3, 0.1), mask=mask)
+        self.acquired |= mask
+        self.consecutive_rejections[mask] = 0
