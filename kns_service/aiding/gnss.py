@@ -1,6 +1,7 @@
 """GNSS position and velocity measurement models (SPEC §1.2, §1.4).
 
-Position: z = p_INS - p_GNSS (NED, m) = dr - pb - pc_x - white.
+Position: z = p_INS(t) - p_GNSS(t) (NED, m) = dr - pb - pc_x - white, the INS position
+taken from its history at the fix's time of validity t.
 Velocity: z = v_INS(t - tau) - v_GNSS(t) with tau the current latency estimate taken from
 the INS history; the residual latency d_tau, the velocity error dv(t - tau) ~= dv(t) - tau
 [f_n x] psi and the GNSS systematic error give
@@ -37,9 +38,8 @@ def position_measurement(nav, layout, epoch: GnssEpoch, white_sigma_m: float,
     """(innovation (B,3), H (B,3,n), R (B,3,3)) of the GNSS position.
     With shaping/bias states the white part is ``white_sigma_m``; without them the
     receiver's reported sigma is the measurement noise."""
-    s = nav.ins.state
-    z = earth.position_error_ned_m(s.lat_rad, s.lon_rad, s.h_m,
-                                   epoch.lat_rad, epoch.lon_rad, epoch.h_m)
+    lat, lon, h = nav.position_at(np.full(nav.B, epoch.t_s))    # INS at the fix's time
+    z = earth.position_error_ned_m(lat, lon, h, epoch.lat_rad, epoch.lon_rad, epoch.h_m)
     B = z.shape[0]
     H = np.zeros((B, 3, layout.n))
     H[:, :, layout["dr"]] = np.eye(3)

@@ -9,19 +9,24 @@ from ..nav.attitude import quat_mul, quat_normalize, rotvec_to_quat, wrap_pi
 from .gnss import GnssEpoch, position_measurement, velocity_measurement
 
 HEADING_ALIGN_MIN_SPEED_MPS = 5.0
+HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
 
 
 class GnssControl:
     """GNSS acquisition and fusion for the B realizations of a NavFilter.
 
-    Acquisition (the first valid fix, or ``reacquire_after`` consecutive rejected epochs):
-    heading from GNSS velocity against the INS velocity (in motion), then position and
-    velocity reset to the fix with the covariance set to match. Each acquisition after the
-    first is a reset, counted in ``resets``."""
+    Acquisition (the first valid fix, ``reacquire_after`` consecutive rejected epochs, or
+    the first fix in motion while the heading is still unknown): heading from GNSS
+    velocity against the INS velocity (in motion), then position and velocity reset to the
+    fix with the covariance set to match. Each acquisition after the first is a reset,
+    counted in ``resets``."""
 
-    def __init__(self, cfg, batch: int, reacquire_after: int = 10):
+    def __init__(self, cfg, batch: int, reacquire_after: int = 10,
+                 heading_unknown: bool = False):
         self.cfg = cfg
         self.acquired = np.zeros(batch, bool)
+        # heading still to be aligned from GNSS velocity (the vehicle was too slow)
+        self.heading_pending = np.full(batch, heading_unknown and cfg.gnss_heading_alignment)
         self.consecutive_rejections = np.zeros(batch, int)
         self.resets = np.zeros(batch, int)
         self.reacquire_after = reacquire_after
@@ -31,12 +36,24 @@ class GnssControl:
         valid = np.asarray(ep.valid, bool)
         acquire = valid & ~self.acquired
         again = valid & self.acquired & (self.consecutive_rejections >= self.reacquire_after)
-        fuse = valid & self.acquired & ~again
+        late_heading = (valid & self.acquired & ~again & self.heading_pending
+                        & self._moving(ep))
+        # with the heading unknown the INS velocity has no direction: fuse only at rest
+        v_ins = filt.ins.state.v_n_mps
+        speed = np.maximum(np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1]),
+                           np.hypot(v_ins[:, 0], v_ins[:, 1]))
+        creeping = self.heading_pending & (speed > HEADING_PENDING_MAX_FUSE_SPEED_MPS)
+        fuse = valid & self.acquired & ~again & ~late_heading & ~creeping
         if fuse.any():
             self._fuse(filt, ep, fuse)
-        if (acquire | again).any():
-            self.resets += again
-            self._acquire(filt, ep, acquire | again)
+        self.resets += again | late_heading
+        reset = acquire | again | late_heading
+        if reset.any():
+            self._acquire(filt, ep, reset)
+
+    @staticmethod
+    def _moving(ep) -> np.ndarray:
+        return np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1]) >= HEADING_ALIGN_MIN_SPEED_MPS
 
     def _fuse(self, filt, ep, mask) -> None:
         cfg, L = self.cfg, filt.layout
@@ -65,12 +82,20 @@ class GnssControl:
         rot = np.zeros((filt.B, 3))
         rot[:, 2] = -d_psi
         s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(rot), s.q_nb))
-        aligned = d_psi != 0.0
+        aligned = mask & np.isfinite(psi_gnss) & np.isfinite(psi_ins) & cfg.gnss_heading_alignment
+        self.heading_pending &= ~aligned
         if aligned.any() and "psi" in L:
             speed = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
             sig = np.hypot(3.0 * cfg.gnss_vel_sigma_mps / np.maximum(speed, 1.0),
                            np.radians(0.2))
             filt.reset_states("psi", 2, sig, aligned)
+            if "tau_gnss" in L:
+                # what the latency state learnt with a wrong heading is not to be trusted
+                filt.est.tau_gnss_s[aligned] = cfg.gnss_vel_latency_s
+                filt.reset_states("tau_gnss", 0, cfg.initial.tau_gnss_s, aligned)
+        c, sn = np.cos(-d_psi), np.sin(-d_psi)               # the INS acceleration, turned
+        a_n = np.stack([c * a_n[:, 0] - sn * a_n[:, 1], sn * a_n[:, 0] + c * a_n[:, 1],
+                        a_n[:, 2]], axis=-1)
         v_now = ep.v_n_mps + a_n * filt.est.tau_gnss_s[:, None]   # latency-compensated
         if "gnss_pb" in L:
             sigma_pos = np.full(3, cfg.gnss_pos_white_sigma_m)
@@ -79,5 +104,8 @@ class GnssControl:
             sigma_pos = np.stack([ep.sigma_h_m, ep.sigma_h_m, sv], -1)
         filt.reset_position_velocity(ep.lat_rad, ep.lon_rad, ep.h_m, v_now, sigma_pos,
                                      np.full(3, 0.1), mask=mask)
+        if "psi" in L and (mask & self.heading_pending).any():
+            # heading still unknown: keep the filter off it until the alignment in motion
+            filt.reset_states("psi", 2, 0.0, mask & self.heading_pending)
         self.acquired |= mask
         self.consecutive_rejections[mask] = 0

@@ -119,6 +119,7 @@ class NavFilter:
         n_hist = int(np.ceil(history_s / imu_dt_s)) + 3
         self._hist_v = np.zeros((n_hist, B, 3))
         self._hist_f = np.zeros((n_hist, B, 3))
+        self._hist_p = np.zeros((n_hist, B, 3))    # lat_rad, lon_rad, h_m
         self._hist_t = np.full(n_hist, -np.inf)
         self._hist_i = 0
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
@@ -192,6 +193,8 @@ class NavFilter:
         self._hist_t[i] = self.t_s
         self._hist_v[i] = s.v_n_mps
         self._hist_f[i] = self.ins.last_dv_sf_n / dt_s
+        self._hist_p[i, :, 0], self._hist_p[i, :, 1], self._hist_p[i, :, 2] = (
+            s.lat_rad, s.lon_rad, s.h_m)
         self._hist_i += 1
         self._acc_t += dt_s
         self._acc_dth += dth
@@ -203,11 +206,25 @@ class NavFilter:
     def history_at(self, t_s):
         """INS velocity v_n (m/s), kinematic acceleration dv_n/dt (m/s^2) and specific
         force f_n (m/s^2) at times t_s (B,), interpolated from the IMU-rate history."""
+        v, a, f, _ = self._interpolate(t_s)
+        return v, a, f
+
+    def position_at(self, t_s):
+        """INS (lat_rad, lon_rad, h_m) at times t_s (B,), from the IMU-rate history."""
+        p = self._interpolate(t_s)[3]
+        return p[:, 0], p[:, 1], p[:, 2]
+
+    def _interpolate(self, t_s):
         n = len(self._hist_t)
         order = (np.arange(n) + self._hist_i) % n            # oldest first
         ht = self._hist_t[order]
         valid = np.isfinite(ht)
-        ht, hv, hf = ht[valid], self._hist_v[order][valid], self._hist_f[order][valid]
+        s = self.ins.state
+        if valid.sum() < 2:                                  # just reset: the present only
+            zero = np.zeros((self.B, 3))
+            return s.v_n_mps, zero, zero, np.stack([s.lat_rad, s.lon_rad, s.h_m], axis=-1)
+        ht = ht[valid]
+        hv, hf, hp = (h[order][valid] for h in (self._hist_v, self._hist_f, self._hist_p))
         t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
         j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
         w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
@@ -215,7 +232,8 @@ class NavFilter:
         v = hv[j, b] * (1 - w) + hv[j + 1, b] * w
         a = (hv[j + 1, b] - hv[j, b]) / (ht[j + 1] - ht[j])[:, None]
         f = hf[j, b] * (1 - w) + hf[j + 1, b] * w
-        return v, a, f
+        p = hp[j, b] * (1 - w) + hp[j + 1, b] * w
+        return v, a, f, p
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True) -> UpdateStatus:
@@ -240,9 +258,12 @@ class NavFilter:
         if "dr" in L:
             dr = x[:, L["dr"]]
             r_n, r_e = earth.radii_m(s.lat_rad)
-            s.lat_rad = s.lat_rad - dr[:, 0] / (r_n + s.h_m)
-            s.lon_rad = s.lon_rad - dr[:, 1] / ((r_e + s.h_m) * np.cos(s.lat_rad))
+            d_lat = dr[:, 0] / (r_n + s.h_m)
+            d_lon = dr[:, 1] / ((r_e + s.h_m) * np.cos(s.lat_rad))
+            s.lat_rad = s.lat_rad - d_lat
+            s.lon_rad = s.lon_rad - d_lon
             s.h_m = s.h_m + dr[:, 2]
+            self._hist_p -= np.stack([d_lat, d_lon, -dr[:, 2]], axis=-1)[None]
         dv = np.zeros((self.B, 3))
         if "dv" in L:
             dv = x[:, L["dv"]]

@@ -1,0 +1,40 @@
+"""``kns montecarlo``: the simulation bench."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _filter_configs(name: str):
+    from ..nav.filter import FilterConfig
+    return {"full": [FilterConfig()], "paper": [FilterConfig.paper()],
+            "both": [FilterConfig(), FilterConfig.paper()]}[name]
+
+
+def run_bench(args) -> int:
+    from sim_link.montecarlo import run_montecarlo
+    from sim_link.report import gnss_table, table_markdown, write_report
+    from sim_link.scenario import load_scenario
+
+    scn = load_scenario(args.scenario)
+    tables, results = [], []
+    for fcfg in _filter_configs(args.config):
+        res, wall = run_montecarlo(scn, fcfg, args.runs, seed=args.seed, workers=args.workers,
+                                   show_progress=not args.quiet)
+        tables.append(gnss_table(res, scn, fcfg, args.runs, args.seed, wall))
+        results.append(res)
+    paths = write_report(tables, results, scn, args.out)
+    print(table_markdown(tables))
+    print("written: " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("montecarlo", help="Monte Carlo simulation bench")
+    p.add_argument("--scenario", required=True, help="scenario name or TOML path")
+    p.add_argument("--runs", type=int, default=880)
+    p.add_argument("--config", choices=("paper", "full", "both"), default="both")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_bench)

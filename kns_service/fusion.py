@@ -1,0 +1,250 @@
+"""The fusion core for one vehicle: the one input gate of the daemon, ``kns replay`` and
+the tests. Samples enter in valid-time order through :meth:`FusionCore.push` with their
+time on the fusion timeline; :meth:`FusionCore.solution` gives the navigation solution.
+Pure: no I/O, no clock reads (time is what the caller hands in)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+
+from .aiding.gnss import GnssEpoch
+from .aiding.gnss_control import GnssControl
+from .configschema import param
+from .modes import ModeConfig, ModeController
+from .nav.alignment import gyrocompass, level
+from .nav.attitude import euler_to_quat, quat_to_euler
+from .nav.filter import FilterConfig, NavFilter
+from .nav.strapdown import NavState, RateIntegrator
+
+EARTH_G_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class AlignmentConfig:
+    """Initial alignment of the INS."""
+
+    static_s: float = param(30.0, min=1.0, max=600.0, unit="s",
+                            doc="stationary levelling window")
+    heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss"),
+                                doc="gnss = in motion, from GNSS velocity at acquisition")
+    heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg",
+                               doc="initial heading when heading_source = config")
+    heading_sigma_deg: float = param(3.0, min=0.01, max=180.0, unit="deg")
+    max_rate_dps: float = param(1.0, min=0.01, unit="deg/s",
+                                doc="stationarity: largest gyro rate in the window")
+    max_accel_dev_mps2: float = param(0.3, min=0.01, unit="m/s^2",
+                                      doc="stationarity: largest | |f| - g | in the window")
+    position: tuple[float, float, float] | None = param(
+        None, doc="initial [lat_deg, lon_deg, h_m]; default: the first GNSS fix")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Everything the fusion core needs."""
+
+    filter: FilterConfig = param(default_factory=FilterConfig)
+    modes: ModeConfig = param(default_factory=ModeConfig)
+    alignment: AlignmentConfig = param(default_factory=AlignmentConfig)
+    imu_rate_hz: float = param(100.0, min=10.0, max=2000.0, unit="Hz",
+                               doc="nominal IMU rate (filter tuning and gap detection)")
+
+
+@dataclass(frozen=True)
+class NavSolution:
+    """The navigation solution at ``t_s`` (fusion timeline). Covariances in NED (m^2,
+    (m/s)^2) and of psi_n (rad^2); NaN where the state does not estimate them."""
+
+    t_s: float
+    mode: str
+    valid: bool
+    lat_rad: float
+    lon_rad: float
+    h_m: float
+    v_n_mps: tuple[float, float, float]
+    q_nb: tuple[float, float, float, float]
+    euler_rad: tuple[float, float, float]
+    omega_b_radps: tuple[float, float, float]
+    cov_pos_ned_m2: np.ndarray
+    cov_vel_ned_m2ps2: np.ndarray
+    cov_att_rad2: np.ndarray
+    reset_counter: int
+    quality: int
+    tau_gnss_s: float
+
+
+def quality_from_sigma(sigma_h_m: float) -> int:
+    """0-100: 100 at 1 m horizontal 1-sigma, 67 at 10 m, 33 at 100 m, 0 at 1 km."""
+    if not np.isfinite(sigma_h_m):
+        return 0
+    return int(np.clip(round(100.0 * (1.0 - np.log10(max(sigma_h_m, 1.0)) / 3.0)), 0, 100))
+
+
+@dataclass
+class _AlignWindow:
+    f_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    w_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t_sum: float = 0.0
+    restarts: int = 0
+
+
+class FusionCore:
+    """INS + Kalman filter + mode logic for one vehicle."""
+
+    def __init__(self, cfg: FusionConfig):
+        self.cfg = cfg
+        self.modes = ModeController(cfg.modes)
+        self.filter: NavFilter | None = None
+        self.gnss: GnssControl | None = None
+        self.t_s: float | None = None
+        self.reset_counter = 0
+        self.counters = {"imu": 0, "imu_gap": 0, "imu_invalid": 0, "gnss": 0,
+                         "gnss_invalid": 0, "gnss_before_align": 0, "rvs_ignored": 0}
+        self._rates: dict[str, RateIntegrator] = {}
+        self._align = _AlignWindow()
+        self._position0 = None
+        if cfg.alignment.position is not None:
+            lat, lon, h = cfg.alignment.position
+            self._position0 = (np.radians(lat), np.radians(lon), float(h))
+        self._last_omega_b = np.zeros(3)
+        self._last_gnss_resets = 0
+
+    # --- the input gate -------------------------------------------------------------
+    def push(self, sample, t_valid_s: float) -> None:
+        """One sample at its valid time on the fusion timeline (non-decreasing)."""
+        if isinstance(sample, ImuSample):
+            self._push_imu(sample, t_valid_s)
+        elif isinstance(sample, GnssFix):
+            self._push_gnss(sample, t_valid_s)
+        elif isinstance(sample, (RadarAltitude, DopplerVelocity)):
+            self.counters["rvs_ignored"] += 1
+        if self.t_s is not None:
+            self.modes.tick(self.t_s)
+
+    def _increments(self, s: ImuSample, t_s: float):
+        if s.dtheta_b_rad is not None:
+            return np.asarray(s.dtheta_b_rad), np.asarray(s.dv_b_mps), float(s.dt_s)
+        dt = s.dt_s
+        if dt is None or not (0.0 < dt <= 5.0 / self.cfg.imu_rate_hz):
+            # first sample of a source, or a gap: restart the rate integration
+            self._rates.pop(s.source, None)
+            self.counters["imu_gap"] += dt is not None
+            if self.filter is not None:
+                self.filter.ins.reset_history()
+            return None
+        integ = self._rates.setdefault(s.source, RateIntegrator())
+        dth, dv = integ.push(np.asarray(s.omega_b_radps), np.asarray(s.f_b_mps2), dt)
+        return dth, dv, dt
+
+    def _push_imu(self, s: ImuSample, t_s: float) -> None:
+        if not s.valid:
+            self.counters["imu_invalid"] += 1
+            return
+        inc = self._increments(s, t_s)
+        self.t_s = t_s
+        if inc is None:
+            return
+        dth, dv, dt = inc
+        self.counters["imu"] += 1
+        self._last_omega_b = dth / dt
+        if self.filter is None:
+            self._accumulate_alignment(dth, dv, dt, t_s)
+            return
+        self.filter.propagate(dth[None], dv[None], dt)
+        self.filter.t_s = t_s
+
+    def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
+        a = self.cfg.alignment
+        f = dv / dt
+        moving = (np.linalg.norm(dth / dt) > np.radians(a.max_rate_dps)
+                  or abs(np.linalg.norm(f) - EARTH_G_MPS2) > a.max_accel_dev_mps2)
+        if moving:
+            if self._align.t_sum > 0:
+                self._align = _AlignWindow(restarts=self._align.restarts + 1)
+            return
+        w = self._align
+        w.f_sum += dv
+        w.w_sum += dth
+        w.t_sum += dt
+        if w.t_sum >= a.static_s and self._position0 is not None:
+            self._start(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
+
+    def _start(self, f_b, w_b, t_s) -> None:
+        a = self.cfg.alignment
+        roll, pitch = level(f_b)
+        if a.heading_source == "gyrocompass":
+            yaw, how = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading"
+        elif a.heading_source == "config":
+            yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
+        else:
+            yaw, how = 0.0, "levelled, heading from GNSS velocity in motion"
+        lat, lon, h = self._position0
+        nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.zeros((1, 3)),
+                        euler_to_quat(np.array([[roll, pitch, yaw]])))
+        fcfg = self.cfg.filter
+        if a.heading_source != "gyrocompass":
+            sigma = np.pi if a.heading_source == "gnss" else np.radians(a.heading_sigma_deg)
+            fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
+        self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=a.heading_source == "gnss")
+        self.modes.aligned(t_s, how)
+
+    def _push_gnss(self, fix: GnssFix, t_s: float) -> None:
+        self.counters["gnss"] += 1
+        ok = fix.valid and fix.h_m is not None and fix.v_ned_mps is not None
+        if not ok:
+            self.counters["gnss_invalid"] += 1
+            return
+        if self._position0 is None:
+            self._position0 = (fix.lat_rad, fix.lon_rad, fix.h_m)
+        if self.filter is None:
+            self.counters["gnss_before_align"] += 1
+            return
+        v = fix.v_ned_mps
+        has_vz = v[2] is not None
+        ep = GnssEpoch(t_s, np.array([fix.lat_rad]), np.array([fix.lon_rad]),
+                       np.array([fix.h_m]), np.array([[v[0], v[1], v[2] if has_vz else 0.0]]),
+                       np.array([True]),
+                       None if fix.sigma_h_m is None else np.array([fix.sigma_h_m]),
+                       None if fix.sigma_v_m is None else np.array([fix.sigma_v_m]),
+                       None if fix.sigma_vel_mps is None else np.array([fix.sigma_vel_mps]),
+                       has_vertical_velocity=has_vz)
+        was_acquired = bool(self.gnss.acquired[0])
+        self.gnss.handle(self.filter, ep)
+        resets = int(self.gnss.resets[0])
+        if not was_acquired or resets != self._last_gnss_resets:
+            self.reset_counter += 1                  # position/velocity step: a discontinuity
+            self._last_gnss_resets = resets
+        self.modes.gnss_fused(t_s)
+
+    # --- output -----------------------------------------------------------------------
+    def solution(self) -> NavSolution | None:
+        """The current solution, or None before alignment."""
+        f = self.filter
+        if f is None:
+            return None
+        s, L, P = f.ins.state, f.layout, f.P[0]
+
+        def cov(block, m=3):
+            out = np.full((3, 3), np.nan)
+            if block in L:
+                sl = L[block]
+                k = sl.stop - sl.start
+                out[:k, :k] = P[sl, sl]
+            return out
+
+        c_pos = cov("dr")
+        c_vel = cov("dv") if "dv" in L else cov("dv_h")
+        sigma_h = float(np.sqrt(max(c_pos[0, 0] + c_pos[1, 1], 0.0) / 2.0))
+        ok = self.modes.mode != "align" and np.isfinite(s.lat_rad[0]) and np.isfinite(s.v_n_mps).all()
+        return NavSolution(
+            t_s=f.t_s, mode=self.modes.mode, valid=bool(ok),
+            lat_rad=float(s.lat_rad[0]), lon_rad=float(s.lon_rad[0]), h_m=float(s.h_m[0]),
+            v_n_mps=tuple(map(float, s.v_n_mps[0])), q_nb=tuple(map(float, s.q_nb[0])),
+            euler_rad=tuple(map(float, quat_to_euler(s.q_nb[0]))),
+            omega_b_radps=tuple(map(float, self._last_omega_b)),
+            cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=cov("psi"),
+            reset_counter=self.reset_counter, quality=quality_from_sigma(sigma_h),
+            tau_gnss_s=float(f.est.tau_gnss_s[0]))

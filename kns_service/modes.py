@@ -1,0 +1,80 @@
+"""Which aiding source is fused now: the mode machine, apart from the fusion math.
+
+Modes: ``align`` (waiting for a stationary levelling window or an initial position),
+``inertial`` (free inertial coasting, covariance growing honestly), ``gnss`` (SINS+GNSS,
+priority), ``rvs`` (SINS+RVS when GNSS is invalid or absent longer than its timeout).
+Every transition is recorded with its time and reason.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .configschema import param
+
+MODES = ("align", "inertial", "gnss", "rvs")
+
+
+@dataclass(frozen=True)
+class ModeConfig:
+    """Timeouts of the mode logic."""
+
+    gnss_timeout_s: float = param(3.0, min=0.1, max=60.0, unit="s",
+                                  doc="GNSS invalid or absent this long -> leave GNSS mode")
+    rvs_timeout_s: float = param(1.0, min=0.05, max=60.0, unit="s",
+                                 doc="RVS invalid or absent this long -> inertial")
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One mode change."""
+
+    t_s: float
+    old: str
+    new: str
+    reason: str
+
+
+class ModeController:
+    """Mode from the freshness of the aiding sources; GNSS has priority over RVS."""
+
+    def __init__(self, cfg: ModeConfig):
+        self.cfg = cfg
+        self.mode = "align"
+        self.transitions: list[Transition] = []
+        self.last_gnss_s: float | None = None
+        self.last_rvs_s: float | None = None
+
+    def _set(self, t_s: float, new: str, reason: str) -> None:
+        if new != self.mode:
+            self.transitions.append(Transition(t_s, self.mode, new, reason))
+            self.mode = new
+
+    def aligned(self, t_s: float, how: str) -> None:
+        self._set(t_s, "inertial", f"aligned ({how})")
+
+    def gnss_fused(self, t_s: float) -> None:
+        self.last_gnss_s = t_s
+        if self.mode in ("inertial", "rvs"):
+            self._set(t_s, "gnss", "GNSS valid")
+
+    def rvs_fused(self, t_s: float) -> None:
+        self.last_rvs_s = t_s
+        if self.mode == "inertial" and not self._gnss_fresh(t_s):
+            self._set(t_s, "rvs", "RVS valid, no GNSS")
+
+    def _gnss_fresh(self, t_s: float) -> bool:
+        return self.last_gnss_s is not None and t_s - self.last_gnss_s <= self.cfg.gnss_timeout_s
+
+    def _rvs_fresh(self, t_s: float) -> bool:
+        return self.last_rvs_s is not None and t_s - self.last_rvs_s <= self.cfg.rvs_timeout_s
+
+    def tick(self, t_s: float) -> None:
+        """Time passes: leave a mode whose source went quiet."""
+        if self.mode == "gnss" and not self._gnss_fresh(t_s):
+            if self._rvs_fresh(t_s):
+                self._set(t_s, "rvs", f"GNSS absent or invalid > {self.cfg.gnss_timeout_s:g} s")
+            else:
+                self._set(t_s, "inertial",
+                          f"GNSS absent or invalid > {self.cfg.gnss_timeout_s:g} s, no RVS")
+        elif self.mode == "rvs" and not self._rvs_fresh(t_s):
+            self._set(t_s, "inertial", f"RVS absent or invalid > {self.cfg.rvs_timeout_s:g} s")
