@@ -10,6 +10,8 @@ import numpy as np
 
 from kns_service.aiding.gnss import GnssEpoch
 from kns_service.aiding.gnss_control import GnssControl
+from kns_service.aiding.rvs_control import RvsControl
+from kns_service.aiding.terrain import FlatTerrain
 from kns_service.nav import earth
 from kns_service.nav.alignment import gyrocompass, level
 from kns_service.nav.attitude import attitude_error_psi, euler_to_quat, quat_to_dcm
@@ -17,29 +19,44 @@ from kns_service.nav.filter import FilterConfig, NavFilter
 from kns_service.nav.strapdown import NavState
 
 from .scenario import Scenario
-from .sensors import GnssErrorModel, ImuErrorModel
+from .sensors import GnssErrorModel, ImuErrorModel, RvsErrorModel
 
 RECORD_DT_S = 1.0
 CHUNK_STEPS = 500
 
 
+MODE_CODES = {"inertial": 0, "gnss": 1, "rvs": 2}
+
+
 @dataclass
 class BatchResult:
-    """Recorded errors of one batch, time axis first (float32 to keep memory small)."""
+    """Recorded results of one batch: ``series`` arrays have the record-time axis first
+    (R, B, ...), ``per_run`` arrays the run axis (B, ...). Entries are also attributes:
 
-    t_s: np.ndarray                 # (R,)
-    pos_err_ned_m: np.ndarray       # (R, B, 3)
-    vel_err_ned_mps: np.ndarray     # (R, B, 3)
-    att_err_rad: np.ndarray         # (R, B, 3) psi_n
-    pos_sigma_m: np.ndarray         # (R, B, 3) filter's own 1-sigma (NaN if not estimated)
-    vel_sigma_mps: np.ndarray
-    att_sigma_rad: np.ndarray
-    nees: dict                      # block -> (R, B)
-    tau_gnss_s: np.ndarray          # (R, B)
-    pos_at_gnss_on_m: np.ndarray    # (B, 3)
-    gate_rejected: np.ndarray       # (B,)
-    rejected_by: dict               # measurement name -> (B,) gate rejections
-    gnss_resets: np.ndarray         # (B,) re-acquisitions after repeated rejections
+    series   pos_err_ned_m, vel_err_ned_mps, att_err_rad (psi_n), pos_sigma_m,
+             vel_sigma_mps, att_sigma_rad (the filter's own 1-sigma), tau_gnss_s,
+             tau_rvs_s, gamma_est_rad, gamma_sigma_rad, mode (MODE_CODES)
+    nees     block -> (R, B)
+    per_run  pos_at_gnss_on_m, gamma_true_rad, gate_rejected, gnss_resets, and
+             <measurement>_rejected
+    """
+
+    t_s: np.ndarray
+    series: dict
+    nees: dict
+    per_run: dict
+
+    def __getattr__(self, name):
+        for d in ("series", "per_run"):
+            table = self.__dict__.get(d, {})
+            if name in table:
+                return table[name]
+        raise AttributeError(name)
+
+    @property
+    def rejected_by(self) -> dict:
+        return {k[: -len("_rejected")]: v for k, v in self.per_run.items()
+                if k.endswith("_rejected") and k != "gate_rejected"}
 
 
 def _align(scn: Scenario, traj, imu: ImuErrorModel, rng, B: int) -> NavState:
@@ -98,47 +115,68 @@ def _apply_gnss_faults(gb, faults) -> None:
         gb.pos_err_ned_m[inside] += d
 
 
+def _epochs(t0_s, t1_s, rate_hz, windows=()):
+    """Epoch times from t0 to t1 at rate_hz, outside the (start, duration) windows."""
+    t = np.arange(np.ceil(t0_s * rate_hz), np.floor(t1_s * rate_hz) + 0.5) / rate_hz
+    for w in windows:
+        t = t[(t < w.start_s) | (t >= w.start_s + w.duration_s)]
+    return t
+
+
 def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None) -> BatchResult:
     """Fly ``batch`` realizations of the scenario through the filter."""
     rng = np.random.default_rng(seed)
     traj = scn.trajectory.build()
-    rate = scn.timeline.imu_rate_hz
+    tl = scn.timeline
+    rate = tl.imu_rate_hz
     dt = 1.0 / rate
     t, dth_true, dv_true = traj.imu_increments(rate)
     n_steps = len(dth_true)
     imu = ImuErrorModel(scn.imu, batch, rng)
     nav0 = _align(scn, traj, imu, rng, batch)
     gnss = GnssErrorModel(scn.gnss, batch, rng)
-    tl = scn.timeline
     t_end = t[-1]
-    gnss_t = np.arange(np.ceil(tl.gnss_on_s), np.floor(t_end) + 0.5, 1.0 / scn.gnss.rate_hz)
-    if tl.gnss_lost_s is not None:
-        gnss_t = gnss_t[gnss_t < tl.gnss_lost_s]
+    gnss_end = t_end if tl.gnss_lost_s is None else min(t_end, tl.gnss_lost_s - 1e-9)
+    gnss_t = _epochs(tl.gnss_on_s, gnss_end, scn.gnss.rate_hz, tl.gnss_outage)
     gb = gnss.measure(traj, gnss_t)
     _apply_gnss_faults(gb, tl.gnss_fault)
     gnss_step = {int(round(tj * rate)): j for j, tj in enumerate(gnss_t)}
+    rvs_model = rvs_step = rb = rvs_control = None
+    if tl.rvs_on_s is not None:
+        rvs_model = RvsErrorModel(scn.rvs, batch, rng)
+        rvs_t = _epochs(max(tl.rvs_on_s, 1.0), t_end, scn.rvs.rate_hz)
+        rb = rvs_model.measure(traj, rvs_t)
+        rvs_step = {int(round(tj * rate)): j for j, tj in enumerate(rvs_t)}
+        rvs_control = RvsControl(fcfg, batch, FlatTerrain(scn.rvs.terrain_elevation_m))
     rec_every = int(round(RECORD_DT_S * rate))
     rec_steps = np.arange(rec_every, n_steps + 1, rec_every)
     R = len(rec_steps)
     truth = traj.state_at(t[rec_steps])
     f32 = np.float32
-    out = {k: np.full((R, batch, 3), np.nan, f32) for k in
-           ("pos", "vel", "att", "spos", "svel", "satt")}
+    ser = {k: np.full((R, batch, 3), np.nan, f32) for k in
+           ("pos_err_ned_m", "vel_err_ned_mps", "att_err_rad", "pos_sigma_m", "vel_sigma_mps",
+            "att_sigma_rad", "gamma_est_rad", "gamma_sigma_rad")}
+    for k in ("tau_gnss_s", "tau_rvs_s"):
+        ser[k] = np.full((R, batch), np.nan, f32)
+    ser["mode"] = np.zeros((R, batch), np.int8)
     nees = {k: np.full((R, batch), np.nan, f32) for k in ("pos", "vel", "att")}
-    tau = np.full((R, batch), np.nan, f32)
     pos_on = np.full((batch, 3), np.nan)
     filt = NavFilter(fcfg, nav0, dt)
     control = GnssControl(fcfg, batch)
     L = filt.layout
     vel_block = "dv" if "dv" in L else "dv_h"
-    r = 0
+    nv = 3 if vel_block == "dv" else 2
+    last_gnss = np.full(batch, -np.inf)
+    last_rvs = np.full(batch, -np.inf)
     gnss_started = False
+    r = 0
     for k0 in range(0, n_steps, CHUNK_STEPS):
         k1 = min(k0 + CHUNK_STEPS, n_steps)
         dth, dv = imu.corrupt(dth_true[k0:k1], dv_true[k0:k1], dt)
         for kk in range(k1 - k0):
             s = filt.propagate(dth[kk], dv[kk], dt)
             step = k0 + kk + 1
+            t_now = step * dt
             j = gnss_step.get(step)
             if j is not None:
                 ep = GnssEpoch(gnss_t[j], gb.lat_rad[j], gb.lon_rad[j], gb.h_m[j],
@@ -150,6 +188,14 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
                                                         st.lat_rad, st.lon_rad, st.h_m)
                     gnss_started = True
                 control.handle(filt, ep)
+                last_gnss = np.where(ep.valid, t_now, last_gnss)
+                s = filt.ins.state
+            j = None if rvs_step is None else rvs_step.get(step)
+            if j is not None:
+                gnss_active = t_now - last_gnss <= fcfg.gnss_gap_reset_s
+                fused = rvs_control.handle(filt, rb.t_s[j], rb.height_m[j], rb.vx_a_mps[j],
+                                           rb.vz_a_mps[j], rb.valid[j], gnss_active)
+                last_rvs = np.where(fused, t_now, last_rvs)
                 s = filt.ins.state
             if r < R and step == rec_steps[r]:
                 i = r
@@ -157,24 +203,31 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
                                                 truth.lon_rad[i], truth.h_m[i])
                 ve = s.v_n_mps - truth.v_n_mps[i]
                 ae = attitude_error_psi(quat_to_dcm(s.q_nb), truth.C_nb[i])
-                out["pos"][i], out["vel"][i], out["att"][i] = pe, ve, ae
-                out["spos"][i] = _sigma(filt.P, L, "dr")
-                out["svel"][i, :, : 3 if vel_block == "dv" else 2] = _sigma(
-                    filt.P, L, vel_block, 3 if vel_block == "dv" else 2)
-                out["satt"][i] = _sigma(filt.P, L, "psi")
+                ser["pos_err_ned_m"][i], ser["vel_err_ned_mps"][i] = pe, ve
+                ser["att_err_rad"][i] = ae
+                ser["pos_sigma_m"][i] = _sigma(filt.P, L, "dr")
+                ser["vel_sigma_mps"][i, :, :nv] = _sigma(filt.P, L, vel_block, nv)
+                ser["att_sigma_rad"][i] = _sigma(filt.P, L, "psi")
+                ser["gamma_est_rad"][i] = filt.est.extra["gamma"]
+                ser["gamma_sigma_rad"][i] = _sigma(filt.P, L, "gamma")
+                ser["tau_gnss_s"][i] = filt.est.tau_gnss_s
+                ser["tau_rvs_s"][i] = filt.est.extra["tau_rvs"][:, 0]
+                ser["mode"][i] = np.where(t_now - last_gnss <= fcfg.gnss_gap_reset_s,
+                                          MODE_CODES["gnss"],
+                                          np.where(t_now - last_rvs <= 1.0, MODE_CODES["rvs"],
+                                                   MODE_CODES["inertial"]))
                 nees["pos"][i] = _nees(pe, filt.P, L, "dr")
                 nees["vel"][i] = _nees(ve, filt.P, L, vel_block)
                 nees["att"][i] = _nees(ae, filt.P, L, "psi")
-                tau[i] = filt.est.tau_gnss_s
                 r += 1
         if progress is not None:
             progress.put(k1 - k0)
-    return BatchResult(t[rec_steps], out["pos"], out["vel"], out["att"], out["spos"],
-                       out["svel"], out["satt"], nees, tau, pos_on,
-                       filt.counters["gate_rejected"],
-                       {k[: -len("_rejected")]: v for k, v in filt.counters.items()
-                        if k.endswith("_rejected") and k != "gate_rejected"},
-                       control.resets)
+    per_run = {"pos_at_gnss_on_m": pos_on, "gate_rejected": filt.counters["gate_rejected"],
+               "gnss_resets": control.resets,
+               "gamma_true_rad": (rvs_model.gamma_a_rad if rvs_model is not None
+                                  else np.full((batch, 3), np.nan))}
+    per_run.update({k: v for k, v in filt.counters.items() if k.endswith("_rejected")})
+    return BatchResult(t[rec_steps], ser, nees, per_run)
 
 
 def _worker(args):
@@ -184,16 +237,11 @@ def _worker(args):
 
 def _concat(results: list[BatchResult]) -> BatchResult:
     first = results[0]
-    cat = lambda name, axis: np.concatenate([getattr(r, name) for r in results], axis=axis)
-    return BatchResult(first.t_s, cat("pos_err_ned_m", 1), cat("vel_err_ned_mps", 1),
-                       cat("att_err_rad", 1), cat("pos_sigma_m", 1), cat("vel_sigma_mps", 1),
-                       cat("att_sigma_rad", 1),
+    return BatchResult(first.t_s,
+                       {k: np.concatenate([r.series[k] for r in results], 1) for k in first.series},
                        {k: np.concatenate([r.nees[k] for r in results], 1) for k in first.nees},
-                       cat("tau_gnss_s", 1), cat("pos_at_gnss_on_m", 0),
-                       cat("gate_rejected", 0),
-                       {k: np.concatenate([r.rejected_by[k] for r in results])
-                        for k in first.rejected_by},
-                       cat("gnss_resets", 0))
+                       {k: np.concatenate([r.per_run[k] for r in results], 0)
+                        for k in first.per_run})
 
 
 def run_montecarlo(scn: Scenario, fcfg: FilterConfig, runs: int, seed: int = 1,

@@ -13,7 +13,12 @@ PAPER_TABLE1 = {
     "pos_at_gnss_on_m": {"x": (-2.7, 165.5), "y": (3.8, 40.3), "z": (-8.0, 295.3)},
     "pos_max_m": {"x": (-1.3, 10.1), "y": (-3.4, 12.1), "z": (-0.4, 13.2)},
 }
+PAPER_TABLE2 = {
+    "pos_final_m": {"x": (6.8, 301.0), "y": (-0.5, 103.0), "z": (171.0, 103.0)},
+    "vel_max_mps": {"x": (0.02, 1.3), "y": (0.01, 0.4), "z": (1.0, 0.17)},
+}
 MAX_WINDOW_DELAY_S = 30.0
+ARCMIN = np.pi / (180 * 60)
 
 
 def ned_to_paper(v_ned):
@@ -76,6 +81,63 @@ def gnss_table(res, scn, fcfg, runs, seed, wall_s):
     }
 
 
+def _convergence_time(t, err, threshold, t0):
+    """First time after t0 from which the RMS over runs of ``err`` (R, B) stays below
+    ``threshold``; None if it never does."""
+    rms = np.sqrt(np.nanmean(err**2, axis=1))
+    ok = (rms < threshold) & (t >= t0)
+    bad_after = np.nonzero(~ok & (t >= t0))[0]
+    if ok[-1] and (len(bad_after) == 0 or bad_after[-1] < len(t) - 1):
+        i = bad_after[-1] + 1 if len(bad_after) else np.argmax(t >= t0)
+        return float(t[i])
+    return None
+
+
+def rvs_table(res, scn, fcfg, runs, seed, wall_s):
+    """table.json content for a SINS+RVS run (Table 2 rows)."""
+    tl = scn.timeline
+    t = res.t_s
+    t_lost = tl.gnss_lost_s if tl.gnss_lost_s is not None else t[0]
+    win = t >= t_lost
+    vel_max = signed_max(ned_to_paper(res.vel_err_ned_mps[win]), axis=0)
+    pos_final = ned_to_paper(res.pos_err_ned_m[-1])
+    traj = scn.trajectory.build()
+    tt = np.arange(t_lost, t[-1], 0.5)
+    dist_m = float(np.sum(np.linalg.norm(traj.state_at(tt).v_n_mps[:, :2], axis=-1)) * 0.5)
+    g_err = (res.gamma_est_rad - res.gamma_true_rad[None]) / ARCMIN     # (R, B, 3) arcmin
+    tau_err = res.tau_rvs_s - scn.rvs.vel_latency_s
+    estimates = {
+        "tau_rvs_s": {"mean": float(np.mean(res.tau_rvs_s[-1])),
+                      "std": float(np.std(res.tau_rvs_s[-1])), "truth": scn.rvs.vel_latency_s},
+        "tau_gnss_s": {"mean": float(np.mean(res.tau_gnss_s[-1])),
+                       "std": float(np.std(res.tau_gnss_s[-1])),
+                       "truth": scn.gnss.vel_latency_s},
+    }
+    rows = {"pos_final_m": _row(pos_final), "vel_max_mps": _row(vel_max)}
+    if np.isfinite(g_err[-1]).all():
+        estimates["gamma_err_arcmin"] = {
+            ax: {"mean": float(np.mean(g_err[-1, :, i])), "std": float(np.std(g_err[-1, :, i])),
+                 "truth": 0.0} for i, ax in enumerate(("roll_x", "pitch_y", "yaw_z"))}
+    converge = {f"gamma_{ax}_below_2arcmin_s": _convergence_time(t, g_err[..., i], 2.0, 0.0)
+                for i, ax in enumerate(("x", "y", "z"))}
+    converge["tau_rvs_below_0.02s_s"] = _convergence_time(t, tau_err, 0.02, 0.0)
+    return {
+        "scenario": scn.name, "config": fcfg.mode, "runs": runs, "seed": seed,
+        "wall_s": round(wall_s, 2), "axes": AXES,
+        "max_window": f"velocity max from GNSS loss ({t_lost:.0f} s) to the end ({t[-1]:.0f} s)",
+        "rvs_distance_m": dist_m,
+        "pos_final_h_sko_pct_of_distance": {
+            ax: 100.0 * rows["pos_final_m"][ax]["std"] / dist_m for ax in ("x", "z")},
+        "rows": rows,
+        "paper": {r: {ax: {"mean": m, "std": s} for ax, (m, s) in v.items()}
+                  for r, v in PAPER_TABLE2.items()},
+        "estimates": estimates,
+        "convergence": converge,
+        "gate_rejections_per_run": float(np.mean(res.gate_rejected)),
+        "gnss_resets_per_run": float(np.mean(res.gnss_resets)),
+    }
+
+
 def table_markdown(tables: list[dict]) -> str:
     """Our rows beside the paper's, one block per configuration."""
     lines = []
@@ -91,8 +153,19 @@ def table_markdown(tables: list[dict]) -> str:
                     continue
                 cells = " | ".join(f"{v[a]['mean']:.2f} | {v[a]['std']:.2f}" for a in "xyz")
                 lines.append(f"| {row} | {src} | {cells} |")
+        if "rvs_distance_m" in tab:
+            pct = tab["pos_final_h_sko_pct_of_distance"]
+            lines.append(f"\nDistance flown under RVS: {tab['rvs_distance_m'] / 1000:.1f} km; "
+                         f"final horizontal SKO {pct['x']:.3f} % (x), {pct['z']:.3f} % (z) of it")
         for name, e in tab["estimates"].items():
-            lines.append(f"\n{name}: mean {e['mean']:.4f}, SKO {e['std']:.4f}, truth {e['truth']}")
+            if "mean" in e:
+                lines.append(f"\n{name}: mean {e['mean']:.4f}, SKO {e['std']:.4f}, "
+                             f"truth {e['truth']}")
+            else:
+                lines.append(f"\n{name}: " + ", ".join(
+                    f"{ax} mean {v['mean']:.2f} SKO {v['std']:.2f}" for ax, v in e.items()))
+        for name, v in tab.get("convergence", {}).items():
+            lines.append(f"convergence {name}: {v if v is None else round(v, 1)}")
         for k, c in tab.get("consistency_nees", {}).items():
             lines.append(f"NEES {k} ({c['dof']} dof): run-average inside the 95 % bounds "
                          f"[{c['bounds'][0]:.2f}, {c['bounds'][1]:.2f}] for "
@@ -158,6 +231,54 @@ def write_plots(res, scn, out_dir: Path, tag: str) -> list[Path]:
     return [path]
 
 
+def write_rvs_plots(res, scn, out_dir: Path, tag: str) -> list[Path]:
+    """Fig. 3 style: velocity errors with the ±1σ envelope over the runs, and the
+    misalignment estimates against truth; plus the RVS latency estimate."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = res.t_s
+    fig, axs = plt.subplots(3, 3, figsize=(15, 10), sharex=True)
+    vel = ned_to_paper(res.vel_err_ned_mps)
+    for c, ax_name in enumerate("xyz"):
+        a = axs[0, c]
+        e = vel[..., c]
+        m, sd = np.nanmean(e, axis=1), np.nanstd(e, axis=1)
+        a.plot(t, m, label="mean over runs")
+        a.fill_between(t, m - sd, m + sd, alpha=0.3, label="±1σ over runs")
+        for x in (scn.timeline.gnss_on_s, scn.timeline.gnss_lost_s):
+            if x is not None:
+                a.axvline(x, color="k", lw=0.5)
+        a.set_title(f"velocity error, m/s — {ax_name}")
+        a.set_ylim(-1.0, 1.0)
+    axs[0, 0].legend(fontsize=7)
+    for c, name in enumerate(("x (roll)", "y (pitch)", "z (yaw)")):
+        a = axs[1, c]
+        est, tru = res.gamma_est_rad[..., c] / ARCMIN, res.gamma_true_rad[:, c] / ARCMIN
+        for i in range(min(4, est.shape[1])):
+            a.plot(t, est[:, i], color=f"C{i}", lw=0.8)
+            a.axhline(tru[i], color=f"C{i}", ls=":", lw=0.8)
+        a.set_title(f"misalignment gamma {name}: estimate vs truth (dotted), arcmin")
+        a = axs[2, c]
+        err = est - tru[None]
+        m, sd = np.nanmean(err, axis=1), np.nanstd(err, axis=1)
+        a.plot(t, m)
+        a.fill_between(t, m - sd, m + sd, alpha=0.3)
+        a.plot(t, np.nanmean(res.gamma_sigma_rad[..., c], axis=1) / ARCMIN, "C3--", lw=1,
+               label="filter 1σ")
+        a.set_ylim(-10, 10)
+        a.set_title(f"gamma {name} error, arcmin (±1σ over runs)")
+        a.set_xlabel("time, s")
+    axs[2, 0].legend(fontsize=7)
+    fig.suptitle(f"{scn.name} / {tag}: {vel.shape[1]} runs (axes x = N, y = Up, z = E)")
+    fig.tight_layout()
+    path = out_dir / f"fig3_{scn.name}_{tag}.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return [path]
+
+
 def write_report(tables, results, scn, out_dir) -> list[Path]:
     """table.json (the first configuration's table, the others under "configs"),
     table.md and the plots."""
@@ -170,4 +291,6 @@ def write_report(tables, results, scn, out_dir) -> list[Path]:
     paths = [out / "table.json", out / "table.md"]
     for tab, res in zip(tables, results):
         paths += write_plots(res, scn, out, tab["config"])
+        if "rvs_distance_m" in tab:
+            paths += write_rvs_plots(res, scn, out, tab["config"])
     return paths

@@ -15,8 +15,9 @@ HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
 class GnssControl:
     """GNSS acquisition and fusion for the B realizations of a NavFilter.
 
-    Acquisition (the first valid fix, ``reacquire_after`` consecutive rejected epochs, or
-    the first fix in motion while the heading is still unknown): heading from GNSS
+    Acquisition (the first valid fix, ``reacquire_after`` consecutive rejected epochs, the
+    first fix after a gap longer than ``gnss_gap_reset_s``, or the first fix in motion
+    while the heading is still unknown): heading from GNSS
     velocity against the INS velocity (in motion), then position and velocity reset to the
     fix with the covariance set to match. Each acquisition after the first is a reset,
     counted in ``resets``."""
@@ -30,12 +31,15 @@ class GnssControl:
         self.consecutive_rejections = np.zeros(batch, int)
         self.resets = np.zeros(batch, int)
         self.reacquire_after = reacquire_after
+        self.last_fused_s = np.full(batch, -np.inf)
 
     def handle(self, filt, ep: GnssEpoch) -> None:
         """Process one GNSS epoch."""
         valid = np.asarray(ep.valid, bool)
         acquire = valid & ~self.acquired
-        again = valid & self.acquired & (self.consecutive_rejections >= self.reacquire_after)
+        gap = ep.t_s - self.last_fused_s > self.cfg.gnss_gap_reset_s
+        again = valid & self.acquired & ((self.consecutive_rejections >= self.reacquire_after)
+                                         | gap)
         late_heading = (valid & self.acquired & ~again & self.heading_pending
                         & self._moving(ep))
         # with the heading unknown the INS velocity has no direction: fuse only at rest
@@ -50,6 +54,7 @@ class GnssControl:
         reset = acquire | again | late_heading
         if reset.any():
             self._acquire(filt, ep, reset)
+        self.last_fused_s = np.where(fuse | reset, ep.t_s, self.last_fused_s)
 
     @staticmethod
     def _moving(ep) -> np.ndarray:

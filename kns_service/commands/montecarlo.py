@@ -4,23 +4,28 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def _filter_configs(name: str):
+def _filter_configs(name: str, with_rvs: bool):
+    from dataclasses import replace
+
     from ..nav.filter import FilterConfig
-    return {"full": [FilterConfig()], "paper": [FilterConfig.paper()],
-            "both": [FilterConfig(), FilterConfig.paper()]}[name]
+    full = replace(FilterConfig(), rvs_states=with_rvs)
+    paper = replace(FilterConfig.paper(), rvs_states=with_rvs)
+    return {"full": [full], "paper": [paper], "both": [full, paper]}[name]
 
 
 def run_bench(args) -> int:
     from sim_link.montecarlo import run_montecarlo
-    from sim_link.report import gnss_table, table_markdown, write_report
+    from sim_link.report import gnss_table, rvs_table, table_markdown, write_report
     from sim_link.scenario import load_scenario
 
     scn = load_scenario(args.scenario)
     tables, results = [], []
-    for fcfg in _filter_configs(args.config):
+    with_rvs = scn.timeline.rvs_on_s is not None
+    for fcfg in _filter_configs(args.config, with_rvs):
         res, wall = run_montecarlo(scn, fcfg, args.runs, seed=args.seed, workers=args.workers,
                                    show_progress=not args.quiet)
-        tables.append(gnss_table(res, scn, fcfg, args.runs, args.seed, wall))
+        make_table = rvs_table if with_rvs else gnss_table
+        tables.append(make_table(res, scn, fcfg, args.runs, args.seed, wall))
         results.append(res)
     paths = write_report(tables, results, scn, args.out)
     print(table_markdown(tables))

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..aiding.radar_altitude import RadarAltitudeConfig
+from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
 from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
@@ -22,6 +24,8 @@ from .strapdown import NavState, Strapdown
 
 PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
 FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
+PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
+FULL_RVS_BLOCKS = ("gamma", "tau_rvs", "k_rvs")
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,9 @@ class InitialSigma:
     tilt_rad: float = param(1e-3, min=0.0, unit="rad")
     heading_rad: float = param(0.05, min=0.0, unit="rad")
     tau_gnss_s: float = param(0.3, min=0.0, unit="s")
+    gamma_rad: float = param(0.012, min=0.0, unit="rad", doc="RVS antenna misalignment")
+    tau_rvs_s: float = param(0.15, min=0.0, unit="s")
+    k_rvs: float = param(0.01, min=0.0, doc="Doppler scale factor")
 
 
 @dataclass(frozen=True)
@@ -49,24 +56,34 @@ class FilterConfig:
                                       doc="nominal latency compensated from INS history")
     gnss_heading_alignment: bool = param(True, doc="at acquisition, heading from GNSS "
                                          "velocity against the INS velocity")
+    gnss_gap_reset_s: float = param(3.0, min=0.1, max=120.0, unit="s",
+                                    doc="GNSS back after a gap this long: reset to it")
     gnss_use_position: bool = param(True)
     gnss_use_vertical_velocity: bool = param(True)
     gnss_pos_white_sigma_m: float = param(0.2, min=0.01, unit="m")
     gnss_vel_sigma_mps: float = param(0.015, min=0.001, unit="m/s", doc="if not reported")
+    rvs_states: bool = param(True, doc="estimate the RVS misalignment, latency (and "
+                                       "Doppler scale in full)")
+    rvs_learn_with_gnss: bool = param(True, doc="fuse the Doppler while GNSS is valid too")
+    rvs_use_altitude: bool = param(True, doc="fuse the radar height (needs position states)")
+    doppler: DopplerConfig = param(default_factory=DopplerConfig)
+    radar_altitude: RadarAltitudeConfig = param(default_factory=RadarAltitudeConfig)
     model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
     initial: InitialSigma = param(default_factory=InitialSigma)
 
     def blocks(self) -> tuple[str, ...]:
         if self.mode == "paper":
-            return PAPER_BLOCKS
+            return PAPER_BLOCKS + (PAPER_RVS_BLOCKS if self.rvs_states else ())
         extra = ("sg", "sa") if self.scale_factors else ()
-        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:]
+        rvs = FULL_RVS_BLOCKS if self.rvs_states else ()
+        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs
 
     @classmethod
     def paper(cls) -> "FilterConfig":
         """The paper's reduced SINS+GNSS filter (SPEC §1.4)."""
         return cls(mode="paper", gnss_vel_latency_s=0.0, gnss_use_position=False,
                    gnss_heading_alignment=False, gate_probability=1.0,
+                   rvs_learn_with_gnss=False, rvs_use_altitude=False,
                    gnss_use_vertical_velocity=False, initial=InitialSigma(tau_gnss_s=1.0))
 
 
@@ -109,7 +126,10 @@ class NavFilter:
         self.P = np.broadcast_to(self._initial_P(), (B, self.layout.n, self.layout.n)).copy()
         self.q_psd = noise_psd(self.layout, cfg.model)
         self.est = SensorEstimates(np.zeros((B, 3)), np.zeros((B, 3)), np.zeros((B, 3)),
-                                   np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s))
+                                   np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s),
+                                   {"gamma": np.zeros((B, 3)),
+                                    "tau_rvs": np.full((B, 1), cfg.doppler.latency_s),
+                                    "k_rvs": np.zeros((B, 1))})
         self._feedback_idx = self.layout.feedback_indices()
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
         self._static_phi = {}                 # interval -> constant transition
@@ -120,6 +140,7 @@ class NavFilter:
         self._hist_v = np.zeros((n_hist, B, 3))
         self._hist_f = np.zeros((n_hist, B, 3))
         self._hist_p = np.zeros((n_hist, B, 3))    # lat_rad, lon_rad, h_m
+        self._hist_q = np.zeros((n_hist, B, 4))    # q_nb
         self._hist_t = np.full(n_hist, -np.inf)
         self._hist_i = 0
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
@@ -143,6 +164,9 @@ class NavFilter:
         put("sg", [m.gyro_scale_sigma] * 3)
         put("sa", [m.accel_scale_sigma] * 3)
         put("tau_gnss", s.tau_gnss_s)
+        put("gamma", [s.gamma_rad] * 3)
+        put("tau_rvs", s.tau_rvs_s)
+        put("k_rvs", s.k_rvs)
         put("gnss_pb", [m.gnss_pos_sys_h_sigma_m, m.gnss_pos_sys_h_sigma_m,
                         m.gnss_pos_sys_v_sigma_m])
         if "gnss_pc" in L:
@@ -195,6 +219,7 @@ class NavFilter:
         self._hist_f[i] = self.ins.last_dv_sf_n / dt_s
         self._hist_p[i, :, 0], self._hist_p[i, :, 1], self._hist_p[i, :, 2] = (
             s.lat_rad, s.lon_rad, s.h_m)
+        self._hist_q[i] = s.q_nb
         self._hist_i += 1
         self._acc_t += dt_s
         self._acc_dth += dth
@@ -203,11 +228,12 @@ class NavFilter:
             self.propagate_covariance()
         return s
 
-    def history_at(self, t_s):
+    def history_at(self, t_s, with_attitude: bool = False):
         """INS velocity v_n (m/s), kinematic acceleration dv_n/dt (m/s^2) and specific
-        force f_n (m/s^2) at times t_s (B,), interpolated from the IMU-rate history."""
-        v, a, f, _ = self._interpolate(t_s)
-        return v, a, f
+        force f_n (m/s^2) at times t_s (B,), interpolated from the IMU-rate history; with
+        ``with_attitude`` also q_nb."""
+        v, a, f, _, q = self._interpolate(t_s)
+        return (v, a, f, q) if with_attitude else (v, a, f)
 
     def position_at(self, t_s):
         """INS (lat_rad, lon_rad, h_m) at times t_s (B,), from the IMU-rate history."""
@@ -222,9 +248,11 @@ class NavFilter:
         s = self.ins.state
         if valid.sum() < 2:                                  # just reset: the present only
             zero = np.zeros((self.B, 3))
-            return s.v_n_mps, zero, zero, np.stack([s.lat_rad, s.lon_rad, s.h_m], axis=-1)
+            return (s.v_n_mps, zero, zero, np.stack([s.lat_rad, s.lon_rad, s.h_m], axis=-1),
+                    s.q_nb)
         ht = ht[valid]
-        hv, hf, hp = (h[order][valid] for h in (self._hist_v, self._hist_f, self._hist_p))
+        hv, hf, hp, hq = (h[order][valid] for h in (self._hist_v, self._hist_f, self._hist_p,
+                                                    self._hist_q))
         t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
         j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
         w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
@@ -233,15 +261,20 @@ class NavFilter:
         a = (hv[j + 1, b] - hv[j, b]) / (ht[j + 1] - ht[j])[:, None]
         f = hf[j, b] * (1 - w) + hf[j + 1, b] * w
         p = hp[j, b] * (1 - w) + hp[j + 1, b] * w
-        return v, a, f, p
+        q = quat_normalize(hq[j, b] * (1 - w) + hq[j + 1, b] * w)
+        return v, a, f, p, q
 
     # --- updates ------------------------------------------------------------------
-    def apply_update(self, name, innov, H, R, mask=None, gate=True) -> UpdateStatus:
-        """Kalman update with a measurement model's (innovation, H, R), then feedback."""
+    def apply_update(self, name, innov, H, R, mask=None, gate=True,
+                     frozen=()) -> UpdateStatus:
+        """Kalman update with a measurement model's (innovation, H, R), then feedback.
+        Blocks in ``frozen`` are considered but not corrected."""
         self.propagate_covariance()
         innov = innov - np.einsum("bij,bj->bi", H, self.x)
         thr = chi2_gate(innov.shape[1], self.cfg.gate_probability) if gate else None
-        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask)
+        idx = [i for b in frozen if b in self.layout
+               for i in range(self.layout[b].start, self.layout[b].stop)]
+        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask, idx)
         self.P = guard_covariance(self.P)
         considered = np.ones(self.B, bool) if mask is None else mask
         rejected = considered & ~acc
@@ -273,7 +306,9 @@ class NavFilter:
         self._hist_v -= dv[None]                       # keep the latency history consistent
         if "psi" in L:
             # C_true = exp([psi x]) C_est
-            s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(x[:, L["psi"]]), s.q_nb))
+            dq = rotvec_to_quat(x[:, L["psi"]])
+            s.q_nb = quat_normalize(quat_mul(dq, s.q_nb))
+            self._hist_q = quat_mul(dq[None], self._hist_q)
         e = self.est
         if "bg" in L:
             e.gyro_bias_radps = e.gyro_bias_radps + x[:, L["bg"]]
@@ -287,7 +322,7 @@ class NavFilter:
             e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
         for name in ("gamma", "tau_rvs", "k_rvs"):
             if name in L:
-                e.extra[name] = e.extra.get(name, 0.0) + x[:, L[name]]
+                e.extra[name] = e.extra[name] + x[:, L[name]]
         x[:, self._feedback_idx] = 0.0
 
     def reset_states(self, block: str, index: int, sigma, mask) -> None:

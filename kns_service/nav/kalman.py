@@ -59,12 +59,14 @@ def chi2_gate(dof: int, probability: float) -> float:
     return float(chi2.ppf(probability, dof))
 
 
-def update(x, P, innov, H, R, gate=None, mask=None):
+def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     """Joseph-form update of the batch. ``innov`` (B, m) is z - H x_prior for the error
     state (z the measured difference), H (B, m, n), R (m, m) or (B, m, m).
 
     Realizations with ``mask`` False, or whose normalized innovation squared exceeds
-    ``gate``, are left untouched. Returns (x, P, nis (B,), accepted (B,) bool).
+    ``gate``, are left untouched. States listed in ``frozen`` (indices) get no correction
+    (their gain rows are zeroed: a consider / Schmidt update, still exact in Joseph form).
+    Returns (x, P, nis (B,), accepted (B,) bool).
     Joseph form (I - KH) P (I - KH)^T + K R K^T keeps P positive semi-definite
     under rounding and with a sub-optimal gain."""
     B, m = innov.shape
@@ -83,6 +85,8 @@ def update(x, P, innov, H, R, gate=None, mask=None):
     if not accepted.any():
         return x, P, nis, accepted
     K = PHt @ Sinv
+    if frozen is not None and len(frozen):
+        K[:, frozen, :] = 0.0
     I_KH = np.eye(n) - K @ H
     P_new = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
     x_new = x + np.einsum("bij,bj->bi", K, innov)

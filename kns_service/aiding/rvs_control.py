@@ -1,0 +1,45 @@
+"""Control of RVS fusion, apart from its math: which realizations fuse the Doppler and the
+radar height now (GNSS priority, learning while GNSS is valid, validity and range)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .radar_altitude import radar_altitude_measurement
+from .rvs_velocity import doppler_measurement
+
+
+class RvsControl:
+    """RVS fusion for the B realizations of a NavFilter.
+
+    With ``rvs_learn_with_gnss`` the Doppler is fused also while GNSS is fused (so the
+    misalignment, latency and scale are learnt before GNSS is lost); otherwise only when
+    GNSS is not. The paper configuration does not estimate attitude from the RVS: its
+    attitude states are frozen in these updates."""
+
+    def __init__(self, cfg, batch: int, terrain):
+        self.cfg = cfg
+        self.terrain = terrain
+        self.fused = np.zeros(batch, int)
+        self.out_of_range = np.zeros(batch, int)
+
+    def handle(self, filt, t_s: float, height_m, vx_a_mps, vz_a_mps, valid, gnss_active):
+        """One RVS epoch (both channels) for the realizations with ``valid``; returns the
+        realizations whose Doppler was fused."""
+        cfg, L = self.cfg, filt.layout
+        use = np.asarray(valid, bool).copy()
+        if not cfg.rvs_learn_with_gnss:
+            use &= ~np.asarray(gnss_active, bool)
+        frozen = ("psi",) if cfg.mode == "paper" else ()
+        fused = np.zeros_like(use)
+        if cfg.rvs_use_altitude and "dr" in L and use.any():
+            z, H, R, in_range = radar_altitude_measurement(filt, L, t_s, height_m,
+                                                           self.terrain, cfg.radar_altitude)
+            self.out_of_range += use & ~in_range
+            filt.apply_update("radar_alt", z, H, R, mask=use & in_range, frozen=frozen)
+        if use.any():
+            z, H, R, speed_ok = doppler_measurement(filt, L, t_s, vx_a_mps, vz_a_mps,
+                                                    cfg.doppler)
+            status = filt.apply_update("doppler", z, H, R, mask=use & speed_ok, frozen=frozen)
+            fused = status.accepted
+        self.fused += fused
+        return fused
