@@ -16,7 +16,7 @@ class GnssControl:
     """GNSS acquisition and fusion for the B realizations of a NavFilter.
 
     Acquisition (the first valid fix, ``reacquire_after`` consecutive rejected epochs, the
-    first fix after a gap longer than ``gnss_gap_reset_s``, or the first fix in motion
+    first valid fix after a gap in valid fixes longer than ``gnss_gap_reset_s``, or the first fix in motion
     while the heading is still unknown): heading from GNSS
     velocity against the INS velocity (in motion), then position and velocity reset to the
     fix with the covariance set to match. Each acquisition after the first is a reset,
@@ -31,13 +31,13 @@ class GnssControl:
         self.consecutive_rejections = np.zeros(batch, int)
         self.resets = np.zeros(batch, int)
         self.reacquire_after = reacquire_after
-        self.last_fused_s = np.full(batch, -np.inf)
+        self.last_valid_s = np.full(batch, -np.inf)     # previous valid epoch
 
     def handle(self, filt, ep: GnssEpoch) -> None:
         """Process one GNSS epoch."""
         valid = np.asarray(ep.valid, bool)
         acquire = valid & ~self.acquired
-        gap = ep.t_s - self.last_fused_s > self.cfg.gnss_gap_reset_s
+        gap = ep.t_s - self.last_valid_s > self.cfg.gnss_gap_reset_s
         again = valid & self.acquired & ((self.consecutive_rejections >= self.reacquire_after)
                                          | gap)
         late_heading = (valid & self.acquired & ~again & self.heading_pending
@@ -54,7 +54,7 @@ class GnssControl:
         reset = acquire | again | late_heading
         if reset.any():
             self._acquire(filt, ep, reset)
-        self.last_fused_s = np.where(fuse | reset, ep.t_s, self.last_fused_s)
+        self.last_valid_s = np.where(valid, ep.t_s, self.last_valid_s)
 
     @staticmethod
     def _moving(ep) -> np.ndarray:
