@@ -1,7 +1,8 @@
 """The fusion core for one vehicle: the one input gate of the daemon, ``kns replay`` and
 the tests. Samples enter in valid-time order through :meth:`FusionCore.push` with their
 time on the fusion timeline; :meth:`FusionCore.solution` gives the navigation solution.
-Pure: no I/O, no clock reads (time is what the caller hands in)."""
+Pure: no I/O, no clock reads (time is what the caller hands in); a terrain grid file,
+when configured, is read once at construction."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -12,6 +13,8 @@ from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
+from .aiding.rvs_control import RvsControl
+from .aiding.terrain import FlatTerrain, GridTerrain
 from .configschema import param
 from .modes import ModeConfig, ModeController
 from .nav.alignment import gyrocompass, level
@@ -42,10 +45,25 @@ class AlignmentConfig:
 
 
 @dataclass(frozen=True)
+class TerrainConfig:
+    """Ground under the radar altimeter: flat, or an ESRI ASCII grid (docs/terrain.md)."""
+
+    elevation_m: float = param(0.0, min=-500.0, max=9000.0, unit="m",
+                               doc="flat terrain, ellipsoidal height")
+    grid_file: str | None = param(None, doc="path of an ESRI ASCII grid; overrides flat")
+
+    def build(self):
+        if self.grid_file:
+            return GridTerrain.from_esri_ascii(self.grid_file)
+        return FlatTerrain(self.elevation_m)
+
+
+@dataclass(frozen=True)
 class FusionConfig:
     """Everything the fusion core needs."""
 
     filter: FilterConfig = param(default_factory=FilterConfig)
+    terrain: TerrainConfig = param(default_factory=TerrainConfig)
     modes: ModeConfig = param(default_factory=ModeConfig)
     alignment: AlignmentConfig = param(default_factory=AlignmentConfig)
     imu_rate_hz: float = param(100.0, min=10.0, max=2000.0, unit="Hz",
@@ -101,7 +119,10 @@ class FusionCore:
         self.t_s: float | None = None
         self.reset_counter = 0
         self.counters = {"imu": 0, "imu_gap": 0, "imu_invalid": 0, "gnss": 0,
-                         "gnss_invalid": 0, "gnss_before_align": 0, "rvs_ignored": 0}
+                         "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
+                         "rvs_invalid": 0, "rvs_before_align": 0}
+        self.terrain = cfg.terrain.build()
+        self.rvs: RvsControl | None = None
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -119,7 +140,7 @@ class FusionCore:
         elif isinstance(sample, GnssFix):
             self._push_gnss(sample, t_valid_s)
         elif isinstance(sample, (RadarAltitude, DopplerVelocity)):
-            self.counters["rvs_ignored"] += 1
+            self._push_rvs(sample, t_valid_s)
         if self.t_s is not None:
             self.modes.tick(self.t_s)
 
@@ -189,6 +210,7 @@ class FusionCore:
             fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
         self.gnss = GnssControl(fcfg, 1, heading_unknown=a.heading_source == "gnss")
+        self.rvs = RvsControl(fcfg, 1, self.terrain)
         self.modes.aligned(t_s, how)
 
     def _push_gnss(self, fix: GnssFix, t_s: float) -> None:
@@ -217,7 +239,27 @@ class FusionCore:
         if not was_acquired or resets != self._last_gnss_resets:
             self.reset_counter += 1                  # position/velocity step: a discontinuity
             self._last_gnss_resets = resets
-        self.modes.gnss_fused(t_s)
+        if self.gnss.consecutive_rejections[0] == 0:
+            self.modes.gnss_fused(t_s)
+
+    def _push_rvs(self, s, t_s: float) -> None:
+        self.counters["rvs"] += 1
+        ok = s.valid and (not isinstance(s, DopplerVelocity) or s.quality > 0)
+        if not ok:
+            self.counters["rvs_invalid"] += 1
+            return
+        if self.filter is None or self.gnss.heading_pending[0]:
+            self.counters["rvs_before_align"] += 1
+            return
+        gnss_active = np.array([self.modes.mode == "gnss"])
+        if isinstance(s, RadarAltitude):
+            self.rvs.altitude(self.filter, t_s, np.array([s.height_m]), np.array([True]),
+                              gnss_active)
+            return
+        fused = self.rvs.doppler(self.filter, t_s, np.array([s.vx_a_mps]),
+                                 np.array([s.vz_a_mps]), np.array([True]), gnss_active)
+        if fused[0]:
+            self.modes.rvs_fused(t_s)
 
     # --- output -----------------------------------------------------------------------
     def solution(self) -> NavSolution | None:

@@ -62,7 +62,8 @@ class BatchResult:
 def _align(scn: Scenario, traj, imu: ImuErrorModel, rng, B: int) -> NavState:
     """Initial INS state: stationary levelling (and gyrocompassing) on the simulated IMU
     output at the start pose, heading otherwise from config with its error, position with
-    its error; at rest, so velocity is zero."""
+    its error; velocity the truth's (zero at rest; a moving start is handed its velocity,
+    as an air launch from a carrier)."""
     ini = scn.initial
     rate = scn.timeline.imu_rate_hz
     st = traj.state_at(np.array([0.0]))
@@ -83,7 +84,7 @@ def _align(scn: Scenario, traj, imu: ImuErrorModel, rng, B: int) -> NavState:
     d = rng.standard_normal((B, 3)) * [ini.pos_h_sigma_m, ini.pos_h_sigma_m, ini.pos_v_sigma_m]
     lat = st.lat_rad[0] + d[:, 0] / (r_n + st.h_m[0])
     lon = st.lon_rad[0] + d[:, 1] / ((r_e + st.h_m[0]) * np.cos(st.lat_rad[0]))
-    return NavState(lat, lon, st.h_m[0] - d[:, 2], np.zeros((B, 3)), q)
+    return NavState(lat, lon, st.h_m[0] - d[:, 2], np.repeat(st.v_n_mps, B, axis=0), q)
 
 
 def _sigma(P, layout, block, size=3):
@@ -193,8 +194,9 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
             j = None if rvs_step is None else rvs_step.get(step)
             if j is not None:
                 gnss_active = t_now - last_gnss <= fcfg.gnss_gap_reset_s
-                fused = rvs_control.handle(filt, rb.t_s[j], rb.height_m[j], rb.vx_a_mps[j],
-                                           rb.vz_a_mps[j], rb.valid[j], gnss_active)
+                rvs_control.altitude(filt, rb.t_s[j], rb.height_m[j], rb.valid[j], gnss_active)
+                fused = rvs_control.doppler(filt, rb.t_s[j], rb.vx_a_mps[j], rb.vz_a_mps[j],
+                                            rb.valid[j], gnss_active)
                 last_rvs = np.where(fused, t_now, last_rvs)
                 s = filt.ins.state
             if r < R and step == rec_steps[r]:

@@ -81,13 +81,16 @@ class GnssControl:
         # error (dominant before GNSS); rotate the attitude back about the Down axis.
         psi_gnss = heading_from_velocity(ep.v_n_mps, HEADING_ALIGN_MIN_SPEED_MPS)
         psi_ins = heading_from_velocity(v_ins, HEADING_ALIGN_MIN_SPEED_MPS)
-        d_psi = np.where(mask & np.isfinite(psi_gnss) & np.isfinite(psi_ins)
+        # only at the first acquisition or while the heading is unknown: a re-acquisition
+        # after a gap keeps the heading the filter has
+        first = mask & (~self.acquired | self.heading_pending)
+        d_psi = np.where(first & np.isfinite(psi_gnss) & np.isfinite(psi_ins)
                          & cfg.gnss_heading_alignment, wrap_pi(psi_ins - psi_gnss), 0.0)
         s = filt.ins.state
         rot = np.zeros((filt.B, 3))
         rot[:, 2] = -d_psi
         s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(rot), s.q_nb))
-        aligned = mask & np.isfinite(psi_gnss) & np.isfinite(psi_ins) & cfg.gnss_heading_alignment
+        aligned = first & np.isfinite(psi_gnss) & np.isfinite(psi_ins) & cfg.gnss_heading_alignment
         self.heading_pending &= ~aligned
         if aligned.any() and "psi" in L:
             speed = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])

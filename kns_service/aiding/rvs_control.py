@@ -22,24 +22,35 @@ class RvsControl:
         self.fused = np.zeros(batch, int)
         self.out_of_range = np.zeros(batch, int)
 
-    def handle(self, filt, t_s: float, height_m, vx_a_mps, vz_a_mps, valid, gnss_active):
-        """One RVS epoch (both channels) for the realizations with ``valid``; returns the
-        realizations whose Doppler was fused."""
-        cfg, L = self.cfg, filt.layout
+    def _use(self, valid, gnss_active):
         use = np.asarray(valid, bool).copy()
-        if not cfg.rvs_learn_with_gnss:
+        if not self.cfg.rvs_learn_with_gnss:
             use &= ~np.asarray(gnss_active, bool)
-        frozen = ("psi",) if cfg.mode == "paper" else ()
-        fused = np.zeros_like(use)
-        if cfg.rvs_use_altitude and "dr" in L and use.any():
-            z, H, R, in_range = radar_altitude_measurement(filt, L, t_s, height_m,
-                                                           self.terrain, cfg.radar_altitude)
-            self.out_of_range += use & ~in_range
-            filt.apply_update("radar_alt", z, H, R, mask=use & in_range, frozen=frozen)
-        if use.any():
-            z, H, R, speed_ok = doppler_measurement(filt, L, t_s, vx_a_mps, vz_a_mps,
-                                                    cfg.doppler)
-            status = filt.apply_update("doppler", z, H, R, mask=use & speed_ok, frozen=frozen)
-            fused = status.accepted
+        return use
+
+    def _frozen(self):
+        return ("psi",) if self.cfg.mode == "paper" else ()
+
+    def altitude(self, filt, t_s: float, height_m, valid, gnss_active):
+        """One radar height (B,) at t_s; returns the realizations whose height was fused."""
+        cfg, L = self.cfg, filt.layout
+        use = self._use(valid, gnss_active)
+        if not (cfg.rvs_use_altitude and "dr" in L and use.any()):
+            return np.zeros_like(use)
+        z, H, R, in_range = radar_altitude_measurement(filt, L, t_s, height_m, self.terrain,
+                                                       cfg.radar_altitude)
+        self.out_of_range += use & ~in_range
+        return filt.apply_update("radar_alt", z, H, R, mask=use & in_range,
+                                 frozen=self._frozen()).accepted
+
+    def doppler(self, filt, t_s: float, vx_a_mps, vz_a_mps, valid, gnss_active):
+        """One Doppler sample (B,) at t_s; returns the realizations whose velocity was fused."""
+        use = self._use(valid, gnss_active)
+        if not use.any():
+            return use
+        z, H, R, speed_ok = doppler_measurement(filt, filt.layout, t_s, vx_a_mps, vz_a_mps,
+                                                self.cfg.doppler)
+        fused = filt.apply_update("doppler", z, H, R, mask=use & speed_ok,
+                                  frozen=self._frozen()).accepted
         self.fused += fused
         return fused

@@ -335,34 +335,49 @@ class NavFilter:
         P[:, i, i] = np.broadcast_to(np.asarray(sigma, float) ** 2, mask.shape)[mask]
         self.P[mask] = P
 
+    def _fix_error_map(self, block):
+        """G with (reset state) = G x_fix_error + white: the fix's modelled error states
+        (GNSS systematic and correlated position error, systematic velocity error)."""
+        L = self.layout
+        err_blocks = {"dr": ("gnss_pb", "gnss_pc"), "dv": ("gnss_vb",)}.get(block, ())
+        m = L[block].stop - L[block].start
+        G = np.zeros((m, L.n))
+        for eb in err_blocks:
+            if eb in L:
+                step = 2 if eb == "gnss_pc" else 1          # the shaping filter's x states
+                G[np.arange(m), L[eb].start + step * np.arange(m)] = 1.0
+        return G
+
     def reset_position_velocity(self, lat_rad, lon_rad, h_m, v_n_mps, sigma_pos_ned_m,
                                 sigma_vel_mps, mask=None) -> None:
-        """Reset position and velocity to an external fix (GNSS-on); the covariance of the
-        reset states is set to the fix's and their correlations cleared."""
+        """Reset position and velocity to an external fix (GNSS-on, GNSS back), corrected
+        by the fix's currently estimated errors; the covariance of the reset states is
+        rebuilt from dr = pb + pc_x + white, dv = vb + white (white: the given sigmas)."""
         mask = np.ones(self.B, bool) if mask is None else mask
         self.propagate_covariance()
         s, L = self.ins.state, self.layout
-        s.lat_rad = np.where(mask, lat_rad, s.lat_rad)
-        s.lon_rad = np.where(mask, lon_rad, s.lon_rad)
-        s.h_m = np.where(mask, h_m, s.h_m)
-        s.v_n_mps = np.where(mask[:, None], v_n_mps, s.v_n_mps)
+        lat, lon, h = (np.asarray(a, float) for a in (lat_rad, lon_rad, h_m))
+        v_n = np.array(v_n_mps, dtype=float)
+        if "dr" in L:
+            e = np.einsum("ij,bj->bi", self._fix_error_map("dr"), self.x)   # NED, m
+            r_n, r_e = earth.radii_m(lat)
+            lat = lat - e[:, 0] / (r_n + h)
+            lon = lon - e[:, 1] / ((r_e + h) * np.cos(lat))
+            h = h + e[:, 2]
+        if "dv" in L:
+            v_n = v_n - np.einsum("ij,bj->bi", self._fix_error_map("dv"), self.x)
+        s.lat_rad = np.where(mask, lat, s.lat_rad)
+        s.lon_rad = np.where(mask, lon, s.lon_rad)
+        s.h_m = np.where(mask, h, s.h_m)
+        s.v_n_mps = np.where(mask[:, None], v_n, s.v_n_mps)
         self.ins.reset_history()
-        # After the reset the INS error is the fix's error: dr = pb + pc_x + white,
-        # dv = vb + white. Rows of the reset states are rebuilt from those relations.
-        n = L.n
-        for block, sig, err_blocks in (("dr", sigma_pos_ned_m, ("gnss_pb", "gnss_pc")),
-                                       ("dv", sigma_vel_mps, ("gnss_vb",)),
-                                       ("dv_h", np.asarray(sigma_vel_mps)[..., :2], ())):
+        for block, sig in (("dr", sigma_pos_ned_m), ("dv", sigma_vel_mps),
+                           ("dv_h", np.asarray(sigma_vel_mps)[..., :2])):
             if block not in L:
                 continue
             sl = L[block]
             m = sl.stop - sl.start
-            G = np.zeros((m, n))                  # reset state = G @ x_error + white
-            for eb in err_blocks:
-                if eb in L:
-                    e = L[eb]
-                    step = 2 if eb == "gnss_pc" else 1
-                    G[np.arange(m), e.start + step * np.arange(m)] = 1.0
+            G = self._fix_error_map(block)
             P = self.P[mask]
             cross_cov = G @ P                     # (Bm, m, n)
             P[:, sl, :] = cross_cov

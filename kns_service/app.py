@@ -1,0 +1,525 @@
+"""The daemon's composition root: wires the configured objects and runs them in an asyncio
+``TaskGroup``.
+
+Two layers:
+
+- :class:`NavPipeline` -- the one synchronous path from received bytes to output frames:
+  codec (bytes -> samples) -> :class:`~kns_service.timing.TimeAligner` (device clocks ->
+  fusion timeline, reorder window) -> :class:`~kns_service.fusion.FusionCore` -> output
+  predictor -> :class:`~kns_service.mavlink_out.MavlinkOutput`. Its decisions depend only
+  on the chunks handed in (link, bytes, receive time) and their order, so ``kns replay``
+  (:mod:`kns_service.replay`) runs the very same object on a recording and reproduces the
+  live solutions bit for bit.
+- :class:`App` -- the asyncio shell: transports, one reader task per input (the fusion loop:
+  each chunk is recorded, then processed inline), HEARTBEAT and TIMESYNC timers, the health
+  task (systemd STATUS and watchdog, health log, source loss, recorder flush), and a clean
+  shutdown on request (SIGTERM/SIGINT in ``kns run``).
+
+Nothing happens at import.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import socket
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from drivers.codecs.kns_frames import KnsFrameCodec
+from drivers.codecs.mavlink import MavlinkCodec, MavlinkConfig, RawImuScale
+from drivers.codecs.nmea import NmeaCodec, NmeaConfig
+from drivers.codecs.ubx import UbxCodec
+from drivers.samples import TimeSync
+from drivers.transports import TransportClosed, UdpTransport, transport_for_url
+from drivers.validation import Limits
+
+from .config import DaemonConfig, InputConfig
+from .fusion import FusionCore
+from .health import HealthMonitor, SdNotify, format_rates, format_rejections
+from .mavlink_out import MavlinkOutput, sigma_h_v
+from .timing import KIND_OF, SourceTiming, TimeAligner
+
+log = logging.getLogger(__name__)
+
+UDP_RCVBUF_BYTES = 4 << 20
+
+
+def make_codec(inp: InputConfig):
+    """The codec of one input, its sample sources prefixed with the input's name."""
+    limits = Limits(min_fix_type=inp.min_fix_type)
+    if inp.protocol == "mavlink":
+        m = inp.mavlink
+        mcfg = MavlinkConfig(
+            allowed_systems=frozenset(m.allowed_systems) or None,
+            allowed_components=frozenset(m.allowed_components) or None,
+            signing_key=bytes.fromhex(m.signing_key_hex) if m.signing_key_hex else None,
+            require_signing=m.require_signing,
+            raw_imu_scale=RawImuScale(m.raw_imu_accel_mps2_per_lsb, m.raw_imu_gyro_radps_per_lsb),
+            geoid_undulation_m=m.geoid_undulation_m)
+        return MavlinkCodec(inp.name, config=mcfg, limits=limits)
+    if inp.protocol == "kns-frames":
+        return KnsFrameCodec(inp.name, limits=limits)
+    if inp.protocol == "ubx":
+        return UbxCodec(inp.name, limits=limits)
+    return NmeaCodec(inp.name, config=NmeaConfig(frozenset(inp.nmea_sentences)), limits=limits)
+
+
+@dataclass
+class Link:
+    """One input at run time: its config, codec and (live only) transport."""
+
+    cfg: InputConfig
+    codec: object
+    kinds: frozenset[str]
+    processed_chunks: int = 0
+    last_processed_s: float = -math.inf
+
+
+Send = Callable[[str, bytes, float], None]
+
+
+class NavPipeline:
+    """Received chunks -> samples -> timeline -> FusionCore -> output frames.
+
+    ``send(link, frame, t_s)`` takes every output frame; ``on_solution(t_s, sol)`` every
+    solution behind an output instant (the predicted one the outputs are built from);
+    ``on_event(t_s, kind, text)`` mode changes and faults. ``clock`` (monotonic s) is read
+    only to measure the latency of the outputs and to stamp TIMESYNC answers; without it
+    (replay) the receive time stands in. ``wall_clock`` dates GPS_INPUT only.
+    """
+
+    def __init__(self, cfg: DaemonConfig, *, send: Send | None = None,
+                 on_solution: Callable | None = None, on_event: Callable | None = None,
+                 clock: Callable[[], float] | None = None,
+                 wall_clock: Callable[[], float] = time.time) -> None:
+        self.cfg = cfg
+        self.links = {i.name: Link(i, make_codec(i), frozenset(i.fused_kinds)) for i in cfg.inputs}
+        timing = {i.name: SourceTiming(i.clock_domain, i.timestamps == "receive",
+                                       {k: i.latency_s.of(k) for k in ("imu", "gnss", "radar",
+                                                                        "doppler")})
+                  for i in cfg.inputs}
+        self.aligner = TimeAligner(cfg.timing, timing)
+        self.core = FusionCore(cfg.fusion)
+        self.output = MavlinkOutput(cfg.output, wall_clock=wall_clock)
+        self.output_link = cfg.output_link
+        self._send = send or (lambda link, frame, t_s: None)
+        self._on_solution = on_solution or (lambda t_s, sol: None)
+        self._on_event = on_event or (lambda t_s, kind, text: None)
+        self._clock = clock
+        self._n_transitions = 0
+        self.latencies_s: deque[float] = deque(maxlen=200_000)
+        self.counters = {"chunks": 0, "samples": 0, "kind_filtered": 0, "output_instants": 0,
+                         "timesync_answered": 0, "timesync_replies": 0}
+        self.last_solution = None
+
+    # --- the fusion loop ------------------------------------------------------------------
+    def on_chunk(self, link: str, data: bytes, t_rx_s: float) -> None:
+        """Process one chunk received on ``link`` at ``t_rx_s`` (monotonic s)."""
+        L = self.links[link]
+        L.processed_chunks += 1
+        L.last_processed_s = t_rx_s
+        self.counters["chunks"] += 1
+        primary = False
+        aligner = self.aligner
+        for s in L.codec.feed(data, t_rx_s):
+            self.counters["samples"] += 1
+            if isinstance(s, TimeSync):
+                self._timesync(link, s)
+                continue
+            if KIND_OF[type(s).__name__] not in L.kinds:
+                self.counters["kind_filtered"] += 1
+                continue
+            if aligner.add(link, s) == "primary":
+                primary = True
+        released = aligner.release()
+        if released:
+            push = self.core.push
+            for t_s, s in released:
+                push(s, t_s)
+            if len(self.core.modes.transitions) != self._n_transitions:
+                self._mode_changes(t_rx_s)
+        if primary:
+            self._outputs(t_rx_s)
+
+    def _outputs(self, t_rx_s: float) -> None:
+        names = self.output.due(t_rx_s)
+        if not names:
+            return
+        sol = self.core.solution()
+        if sol is None:
+            return
+        sol = self.aligner.predictor.predict(sol, self._bias())
+        self.last_solution = sol
+        self.counters["output_instants"] += 1
+        now = self._clock() if self._clock is not None else t_rx_s
+        self._on_solution(now, sol)
+        frames = self.output.frames(sol, names, self.time_usec(sol.t_s))
+        for f in frames:
+            self._send(self.output_link, f, now)
+        if frames and self._clock is not None and "ODOMETRY" in names:
+            self.latencies_s.append(self._clock() - t_rx_s)
+
+    def _bias(self):
+        """(gyro bias rad/s, accel bias m/s^2) estimated by the filter, for the predictor."""
+        est = getattr(self.core.filter, "est", None)
+        if est is None:
+            return None
+        return tuple(map(float, est.gyro_bias_radps[0])), tuple(map(float, est.accel_bias_mps2[0]))
+
+    def time_usec(self, t_s: float) -> int:
+        """Output timestamp (us) of fusion time ``t_s`` in the configured time base."""
+        if self.cfg.output.time_base == "fusion":
+            return max(0, int(round(t_s * 1e6)))
+        return max(0, int(round(self.aligner.fusion_to_mono(t_s) * 1e6)))
+
+    def now_in_time_base_ns(self, t_mono_s: float) -> int:
+        """Our clock (ns) in the configured time base, for TIMESYNC answers."""
+        if self.cfg.output.time_base == "fusion" and self.aligner.primary_clock is not None:
+            return max(1, int(round(self.aligner.mono_to_fusion(t_mono_s) * 1e9)))
+        return max(1, int(round(t_mono_s * 1e9)))
+
+    def _timesync(self, link: str, s: TimeSync) -> None:
+        if s.tc1_ns == 0:                       # the peer asks: answer with our clock
+            now = self._clock() if self._clock is not None else s.t_rx_s
+            frame = self.output.timesync(self.now_in_time_base_ns(now), s.ts1_ns)
+            self._send(link, frame, now)
+            self.counters["timesync_answered"] += 1
+        else:
+            self.counters["timesync_replies"] += 1
+            self.aligner.timesync_reply(link, s)
+
+    def _mode_changes(self, t_rx_s: float) -> None:
+        trs = self.core.modes.transitions
+        sol = self.core.solution()
+        while self._n_transitions < len(trs):
+            tr = trs[self._n_transitions]
+            self._n_transitions += 1
+            sig_h = sigma_h_v(sol)[0] if sol is not None else math.nan
+            degraded = tr.new == "inertial" and tr.old in ("gnss", "rvs") or (
+                tr.old == "gnss" and tr.new == "rvs")
+            log.log(logging.WARNING if degraded else logging.INFO,
+                    "mode %s -> %s at t=%.2f s: %s (quality %s, sigma_h %.1f m, sources %s)",
+                    tr.old, tr.new, float(tr.t_s), tr.reason,
+                    sol.quality if sol is not None else "-", sig_h,
+                    ", ".join(sorted(self.codec_counts())))
+            text = f"KNS {tr.old}->{tr.new}: {tr.reason}"
+            self._on_event(t_rx_s, "mode", text)
+            self.statustext(text, "warning" if degraded else "info", t_rx_s)
+
+    def statustext(self, text: str, severity: str, t_s: float) -> None:
+        """Send a STATUSTEXT (if enabled) on the output link."""
+        if self.cfg.output.statustext and self.output_link:
+            for f in self.output.statustext(text, severity):
+                self._send(self.output_link, f, t_s)
+
+    # --- reports -------------------------------------------------------------------------
+    def codec_counts(self) -> dict[str, dict[str, int]]:
+        """Merged ``{source: {accepted/reason: n}}`` of every codec."""
+        out: dict[str, dict[str, int]] = {}
+        for L in self.links.values():
+            out.update(L.codec.counters.as_dict())
+        return out
+
+    def latency_summary(self) -> dict[str, float]:
+        """Median, p99 and max of IMU arrival -> ODOMETRY built and sent, ms."""
+        if not self.latencies_s:
+            return {"n": 0}
+        a = np.asarray(self.latencies_s) * 1e3
+        return {"n": int(a.size), "median_ms": float(np.median(a)),
+                "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+    def status_line(self) -> str:
+        """One line: mode, validity, quality, sigma, the sources."""
+        sol = self.core.solution()
+        if sol is None:
+            return f"mode=align (waiting for alignment) pending={self.aligner.pending}"
+        sig_h, sig_v = sigma_h_v(sol)
+        return (f"mode={sol.mode} {'valid' if sol.valid else 'INVALID'} quality={sol.quality} "
+                f"sigma_h={sig_h:.1f}m sigma_v={sig_v:.1f}m t={float(sol.t_s):.1f}s "
+                f"resets={sol.reset_counter}")
+
+    def stats(self) -> dict:
+        """Counters of every stage (for the stats file and the benchmark)."""
+        return {"pipeline": dict(self.counters), "codecs": self.codec_counts(),
+                "aligner": dict(self.aligner.counters),
+                "clocks": {n: m.summary() for n, m in self.aligner.domains.items()},
+                "timesync": {n: vars(e) for n, e in self.aligner.timesync.items()},
+                "core": {k: int(v) for k, v in self.core.counters.items()},
+                "modes": [(float(t.t_s), t.old, t.new, t.reason)
+                          for t in self.core.modes.transitions],
+                "outputs": {"sent": dict(self.output.counters.sent),
+                            "suppressed_invalid": self.output.counters.suppressed_invalid,
+                            "quiet_episodes": self.output.counters.quiet_episodes},
+                "latency": self.latency_summary(),
+                "primary_imu": self.aligner.primary_source}
+
+
+class _Stop(Exception):
+    """Raised inside the task group to end it."""
+
+
+@dataclass
+class _Periodic:
+    period_s: float
+    next_s: float = 0.0
+
+    def due(self, now_s: float) -> bool:
+        if self.period_s <= 0 or now_s < self.next_s:
+            return False
+        self.next_s = now_s + self.period_s
+        return True
+
+
+@dataclass
+class App:
+    """The daemon: ``await App(cfg).run()`` until :meth:`request_stop`.
+
+    ``clock`` is the monotonic clock stamping every received chunk; ``env`` the environment
+    (NOTIFY_SOCKET, WATCHDOG_USEC); ``stats_path`` receives a JSON of every counter at exit.
+    """
+
+    cfg: DaemonConfig
+    clock: Callable[[], float] = time.monotonic
+    wall_clock: Callable[[], float] = time.time
+    env: dict | None = None
+    stats_path: Path | None = None
+    pipeline: NavPipeline = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.recorder = None
+        if self.cfg.recorder.enabled:
+            from .recorder import Recorder
+            self.recorder = Recorder(self.cfg.recorder, [i.name for i in self.cfg.inputs],
+                                     config_text=self.cfg.toml_text,
+                                     config_source=self.cfg.source, wall_clock=self.wall_clock,
+                                     version=_version())
+        self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
+                                    on_event=self._on_event, clock=self.clock,
+                                    wall_clock=self.wall_clock)
+        self.transports = {i.name: transport_for_url(i.url, clock=self.clock) for i in self.cfg.inputs}
+        self.notify = SdNotify(self.env)
+        self.loss = HealthMonitor(self.cfg.health.source_timeout_s)
+        self.health_log = HealthMonitor(self.cfg.health.source_timeout_s)
+        self.ready = asyncio.Event()
+        self._stop: asyncio.Event | None = None
+        self._stop_reason = ""
+        self._stalled = False
+
+    # --- sinks ---------------------------------------------------------------------------
+    def _send(self, link: str | None, frame: bytes, t_s: float) -> None:
+        tr = self.transports.get(link) if link else None
+        if tr is not None:
+            tr.send(frame)
+        if self.recorder is not None:
+            self.recorder.output(link or "", t_s, frame)
+
+    def _on_solution(self, t_s: float, sol) -> None:
+        if self.recorder is not None:
+            self.recorder.solution(t_s, sol)
+
+    def _on_event(self, t_s: float, kind: str, text: str) -> None:
+        if self.recorder is not None:
+            self.recorder.event(t_s, kind, text)
+
+    # --- lifecycle -----------------------------------------------------------------------
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Ask the daemon to shut down cleanly (safe from a signal handler)."""
+        self._stop_reason = reason
+        if self._stop is not None:
+            self._stop.set()
+
+    def local_address(self, link: str):
+        """Bound (host, port) of a listening UDP input (e.g. for ephemeral ports)."""
+        return self.transports[link].local_address
+
+    async def run(self) -> None:
+        """Open everything, run until stopped, then shut down cleanly."""
+        self._stop = self._stop or asyncio.Event()
+        if self._stop_reason:
+            self._stop.set()
+        if self.recorder is not None:
+            self.recorder.open()
+            self.recorder.event(self.clock(), "start", f"kns {_version()} started")
+        try:
+            for name, tr in self.transports.items():
+                await tr.open()
+                if isinstance(tr, UdpTransport):
+                    _enlarge_rcvbuf(tr)
+                log.info("input %s: %s (%s, kinds %s)", name, tr.url, self.cfg.input(name).protocol,
+                         ", ".join(self.cfg.input(name).fused_kinds))
+            log.info("outputs on %s as system %d component %d: ODOMETRY %g Hz (%s/BODY_FRD, %s), "
+                     "GLOBAL_POSITION_INT %g Hz, GPS_INPUT %g Hz, ESTIMATOR_STATUS %g Hz",
+                     self.cfg.output_link or "(no link)", self.cfg.output.system_id,
+                     self.cfg.output.component_id, self.cfg.output.odometry_rate_hz,
+                     self.cfg.output.odometry_frame, self.cfg.output.estimator_type,
+                     self.cfg.output.global_position_rate_hz, self.cfg.output.gps_input_rate_hz,
+                     self.cfg.output.estimator_status_rate_hz)
+            self.notify.ready(self.pipeline.status_line())
+            self.ready.set()
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    for name, tr in self.transports.items():
+                        tg.create_task(self._reader(name, tr), name=f"reader {name}")
+                    if self.cfg.output_link:
+                        tg.create_task(self._heartbeat_loop(), name="heartbeat")
+                        if self.cfg.timing.timesync:
+                            tg.create_task(self._timesync_loop(), name="timesync")
+                    tg.create_task(self._health_loop(), name="health")
+                    tg.create_task(self._stopper(), name="stopper")
+            except* _Stop:
+                pass
+        finally:
+            await self._shutdown()
+
+    async def _stopper(self) -> None:
+        await self._stop.wait()
+        log.info("shutting down: %s", self._stop_reason or "stop requested")
+        raise _Stop
+
+    async def _shutdown(self) -> None:
+        self.notify.stopping()
+        for tr in self.transports.values():
+            try:
+                await tr.close()
+            except OSError as exc:
+                log.warning("closing %s: %s", tr.url, exc)
+        stats = self.stats()
+        log.info("final: %s; latency %s; outputs %s", self.pipeline.status_line(),
+                 stats["latency"], stats["outputs"]["sent"])
+        if self.recorder is not None:
+            self.recorder.event(self.clock(), "stop", "clean shutdown")
+            self.recorder.close()
+            log.info("recorder flushed and closed: %s", ", ".join(map(str, self.recorder.paths)))
+        if self.stats_path is not None:
+            Path(self.stats_path).write_text(json.dumps(stats, indent=1, default=str))
+        self.notify.close()
+
+    def stats(self) -> dict:
+        """Every counter: the pipeline's, the transports', the recorder's, sd_notify's."""
+        s = self.pipeline.stats()
+        s["transports"] = {n: tr.stats.as_dict() for n, tr in self.transports.items()}
+        s["recorder"] = None if self.recorder is None else {
+            "paths": [str(p) for p in self.recorder.paths], "records": self.recorder.records,
+            "write_errors": self.recorder.write_errors}
+        s["sd_notify"] = {"sent": self.notify.sent, "errors": self.notify.errors}
+        return s
+
+    # --- tasks ---------------------------------------------------------------------------
+    async def _reader(self, name: str, tr) -> None:
+        """The fusion loop for one input: record, then process each chunk inline."""
+        on_chunk, rec, notify = self.pipeline.on_chunk, self.recorder, self.notify
+        while True:
+            try:
+                data, t_rx = await tr.recv()
+            except TransportClosed:
+                return
+            if rec is not None:
+                rec.input(name, t_rx, data)
+            on_chunk(name, data, t_rx)
+            notify.watchdog(t_rx)
+
+    async def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.cfg.output.heartbeat_rate_hz
+        while True:
+            sol = self.pipeline.core.solution()
+            frame = self.pipeline.output.heartbeat(sol.mode if sol is not None else None,
+                                                   bool(sol is not None and sol.valid))
+            self._send(self.cfg.output_link, frame, self.clock())
+            await asyncio.sleep(period)
+
+    async def _timesync_loop(self) -> None:
+        while True:
+            frame = self.pipeline.output.timesync(0, int(self.clock() * 1e9))
+            self._send(self.cfg.output_link, frame, self.clock())
+            await asyncio.sleep(self.cfg.timing.timesync_period_s)
+
+    def _pending_input(self, now_s: float) -> str | None:
+        """A link whose received chunks wait unprocessed longer than the stall limit."""
+        for name, tr in self.transports.items():
+            L = self.pipeline.links[name]
+            waiting = tr.stats.rx_chunks - tr.stats.rx_dropped - L.processed_chunks
+            if waiting > 0 and now_s - L.last_processed_s > self.cfg.health.watchdog_stall_s:
+                return name
+        return None
+
+    async def _health_loop(self) -> None:
+        h = self.cfg.health
+        status = _Periodic(h.status_period_s)
+        logline = _Periodic(h.log_period_s)
+        flush = _Periodic(self.cfg.recorder.flush_period_s)
+        logline.next_s = self.clock() + h.log_period_s
+        while True:
+            await asyncio.sleep(min(0.25, h.source_timeout_s / 2))
+            now = self.clock()
+            stalled = self._pending_input(now)
+            if stalled is None:
+                self.notify.watchdog(now)               # the fusion loop keeps up
+                self._stalled = False
+            elif not self._stalled:
+                self._stalled = True
+                log.error("input %s unprocessed for > %.1f s: fusion loop stalled, watchdog "
+                          "pings withheld", stalled, h.watchdog_stall_s)
+            counts = self.pipeline.codec_counts()
+            for source, event in self.loss.update(counts, now):
+                text = f"KNS source {source} {'lost' if event == 'lost' else 'back'}"
+                (log.warning if event == "lost" else log.info)("%s", text)
+                self.pipeline.statustext(text, "warning" if event == "lost" else "info", now)
+                self._on_event(now, "source", text)
+            if status.due(now):
+                self.notify.status(self.pipeline.status_line())
+            if logline.due(now):
+                self.health_log.update(counts, now)
+                p = self.pipeline
+                a = {k: v for k, v in p.aligner.counters.items() if v and k != "released"}
+                tx = {n: tr.stats.tx_dropped for n, tr in self.transports.items()
+                      if tr.stats.tx_dropped}
+                rx = {n: tr.stats.rx_dropped for n, tr in self.transports.items()
+                      if tr.stats.rx_dropped}
+                log.info("health: %s | rates %s | rejected %s | timing %s | latency %s | "
+                         "dropped rx %s tx %s", p.status_line(),
+                         format_rates(self.health_log.rates()),
+                         format_rejections(self.health_log.period_rejections), a or "ok",
+                         p.latency_summary(), rx or 0, tx or 0)
+            if self.recorder is not None and flush.due(now):
+                self.recorder.flush()
+
+
+def _enlarge_rcvbuf(tr: UdpTransport) -> None:
+    """Ask for a larger UDP receive buffer (bursts at 1 kHz); capped by net.core.rmem_max."""
+    sock = getattr(getattr(tr, "_transport", None), "get_extra_info", lambda k: None)("socket")
+    if sock is not None:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        except OSError as exc:
+            log.debug("SO_RCVBUF: %s", exc)
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("kns")
+    except Exception:                                   # not installed: running from source
+        return "dev"
+
+
+async def run_daemon(cfg: DaemonConfig, stop: asyncio.Event | None = None, **kwargs) -> App:
+    """Run the daemon until ``stop`` is set (for ``kns demo`` and tests); returns the App."""
+    app = App(cfg, **kwargs)
+    if stop is not None:
+        async def relay():
+            await stop.wait()
+            app.request_stop("stop event")
+        task = asyncio.create_task(relay())
+    try:
+        await app.run()
+    finally:
+        if stop is not None:
+            task.cancel()
+    return app

@@ -1,0 +1,47 @@
+"""``kns check-config FILE``: validate a daemon configuration.
+
+Exit status 0 when valid (a summary is printed), 2 when the file cannot be read, is not
+TOML, or any key is unknown, of the wrong type or out of range (the message names the key
+path and the expected form)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def summary(cfg) -> str:
+    """A few lines describing a valid configuration."""
+    lines = [f"{cfg.source}: valid"]
+    for i in cfg.inputs:
+        role = " [flight controller]" if i.fc else ""
+        lines.append(f"  input {i.name}: {i.protocol} on {i.url}, kinds {', '.join(i.fused_kinds) or 'none'}, "
+                     f"clock {i.clock_domain}{role}")
+    o = cfg.output
+    lines.append(f"  outputs on {cfg.output_link or '(none)'} as {o.system_id}/{o.component_id}: "
+                 f"ODOMETRY {o.odometry_rate_hz:g} Hz {o.odometry_frame}/BODY_FRD "
+                 f"{o.estimator_type}, GLOBAL_POSITION_INT {o.global_position_rate_hz:g} Hz, "
+                 f"GPS_INPUT {o.gps_input_rate_hz:g} Hz, time base {o.time_base}")
+    r = cfg.recorder
+    lines.append(f"  recorder: {'on, ' + r.path if r.enabled else 'off'}")
+    return "\n".join(lines)
+
+
+def check(args) -> int:
+    from ..config import load_config
+    from ..configschema import ConfigError
+
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as exc:
+        print(f"{args.file}: invalid: {exc}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(summary(cfg))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("check-config", help="validate a daemon configuration file")
+    p.add_argument("file", type=Path)
+    p.add_argument("--quiet", "-q", action="store_true", help="no summary, exit status only")
+    p.set_defaults(func=check)

@@ -1,0 +1,434 @@
+"""The daemon's configuration: one TOML file -> frozen, validated, typed objects.
+
+Layout of the file (every key, its type, default, range and unit: ``docs/config.md``)::
+
+    [[input]]     one table per link: url, protocol, the sample kinds it provides, its
+                  clock domain and latencies; exactly one may be the flight controller
+    [fusion]      kns_service.fusion.FusionConfig (filter, modes, alignment, terrain, ...)
+    [timing]      clock alignment, reorder window, TIMESYNC
+    [output]      MAVLink outputs to the autopilot
+    [health]      health log, systemd status and watchdog, source timeouts
+    [recorder]    raw input/output recording for ``kns replay``
+    [logging]     log level and format
+
+Everything is checked at load time: unknown keys, wrong types and out-of-range values
+raise :class:`~kns_service.configschema.ConfigError` naming the key path (``input[1].url``)
+and the expected form. The objects are frozen and handed down; nothing reads the file
+again.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+from .configschema import ConfigError, build, load_toml, param
+from .fusion import FusionConfig
+
+PROTOCOLS = ("mavlink", "kns-frames", "ubx", "nmea")
+KINDS = ("imu", "gnss", "radar", "doppler")
+PROTOCOL_KINDS = {
+    "mavlink": KINDS,
+    "kns-frames": ("imu", "radar", "doppler"),
+    "ubx": ("gnss",),
+    "nmea": ("gnss",),
+}
+URL_SCHEMES = ("udp", "udpout", "tcp", "serial")
+ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "GPS", "GPS_INS", "MOCAP", "LIDAR",
+                   "AUTOPILOT")
+NMEA_SENTENCES = ("GGA", "RMC", "VTG", "GST")
+
+
+@dataclass(frozen=True)
+class LatencyConfig:
+    """Known, fixed latency of each kind of sample of one input: the time by which the
+    measurement's validity precedes the time its timestamp maps to, in seconds of the
+    fusion timeline (the vehicle's time). Latencies the filter estimates (GNSS velocity,
+    RVS velocity) are left to it: do not configure them here as well."""
+
+    imu: float = param(0.0, min=0.0, max=1.0, unit="s")
+    gnss: float = param(0.0, min=0.0, max=5.0, unit="s")
+    radar: float = param(0.0, min=0.0, max=5.0, unit="s")
+    doppler: float = param(0.0, min=0.0, max=5.0, unit="s")
+
+    def of(self, kind: str) -> float:
+        """Latency of ``kind`` (one of KINDS), s."""
+        return getattr(self, kind)
+
+
+@dataclass(frozen=True)
+class MavlinkInputConfig:
+    """MAVLink link options (drivers.codecs.mavlink.MavlinkConfig)."""
+
+    allowed_systems: tuple[int, ...] = param((), min=1, max=255,
+                                             doc="accepted sender system ids; empty = any")
+    allowed_components: tuple[int, ...] = param((), min=0, max=255,
+                                                doc="accepted sender component ids; empty = any")
+    signing_key_hex: str = param("", doc="MAVLink 2 signing key, 64 hex digits; empty = none")
+    require_signing: bool = param(False, doc="reject unsigned frames (needs signing_key_hex)")
+    geoid_undulation_m: float = param(0.0, min=-150.0, max=150.0, unit="m",
+                                      doc="ellipsoid minus MSL height for MSL-only GNSS heights")
+    raw_imu_accel_mps2_per_lsb: float = param(9.80665e-3, min=1e-9, max=10.0, unit="m/s^2",
+                                              doc="RAW_IMU accelerometer scale")
+    raw_imu_gyro_radps_per_lsb: float = param(1e-3, min=1e-9, max=10.0, unit="rad/s",
+                                              doc="RAW_IMU gyro scale")
+
+    def __post_init__(self):
+        key = self.signing_key_hex
+        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+            raise ValueError("signing_key_hex: expected 64 hex digits (32 bytes)")
+        if self.require_signing and not key:
+            raise ValueError("require_signing = true needs signing_key_hex")
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """One input link: a transport URL, a protocol, and what is taken from it."""
+
+    name: str = param(doc="link name: prefix of its sample sources ('fc' -> 'fc/HIGHRES_IMU:0')")
+    url: str = param(doc="udp:HOST:PORT (listen), udpout:HOST:PORT, tcp:HOST:PORT, "
+                         "serial:PATH:BAUD")
+    protocol: str = param("mavlink", choices=PROTOCOLS)
+    kinds: tuple[str, ...] | None = param(None, choices=KINDS,
+                                          doc="sample kinds fused from this input; default: "
+                                              "all the protocol provides; [] = none (a link "
+                                              "for outputs and TIMESYNC only)")
+    fc: bool = param(False, doc="the flight-controller link (mavlink): outputs, HEARTBEAT, "
+                                "TIMESYNC go here unless [output] link says otherwise")
+    clock: str = param("", doc="clock domain of the device timestamps; inputs naming the "
+                               "same domain share one clock model; empty = the input's name")
+    timestamps: str = param("device", choices=("device", "receive"),
+                            doc="device: the samples' own time tags; receive: the receive "
+                                "time (for devices without a usable clock)")
+    latency_s: LatencyConfig = param(default_factory=LatencyConfig)
+    min_fix_type: int = param(3, min=0, max=6, doc="GNSS fixes below this fix type are rejected")
+    nmea_sentences: tuple[str, ...] = param(NMEA_SENTENCES, choices=NMEA_SENTENCES,
+                                            doc="NMEA sentences completing an epoch")
+    mavlink: MavlinkInputConfig = param(default_factory=MavlinkInputConfig)
+
+    @property
+    def clock_domain(self) -> str:
+        """The clock domain name (``clock`` or the input's name)."""
+        return self.clock or self.name
+
+    @property
+    def fused_kinds(self) -> tuple[str, ...]:
+        """The kinds taken from this input."""
+        return PROTOCOL_KINDS[self.protocol] if self.kinds is None else self.kinds
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Time alignment: device clocks onto the fusion timeline, reorder window, TIMESYNC.
+
+    The fusion timeline is the primary IMU's device time. Every other clock domain is
+    mapped through the daemon's monotonic clock by a model (offset and rate) estimated
+    online from (device time, receive time) pairs: rate by exponentially weighted least
+    squares, offset by the lower envelope of the receive delays."""
+
+    primary_imu: str = param("", doc="sample source of the IMU that drives the fusion "
+                                     "timeline, e.g. 'fc/HIGHRES_IMU:0'; empty = the first "
+                                     "IMU source heard")
+    reorder_window_s: float = param(0.01, min=0.0, max=0.5, unit="s",
+                                    doc="monotonic time samples are held to be put in "
+                                        "valid-time order; the outputs are predicted over it")
+    late_drop_s: float = param(0.5, min=0.0, max=10.0, unit="s",
+                               doc="a sample later than this (monotonic s) behind the fusion "
+                                   "core is dropped; less late ones are fused at the core's time")
+    max_pending: int = param(20000, min=100, max=1000000,
+                             doc="samples held in the reorder window at most")
+    clock_fit_tau_s: float = param(30.0, min=1.0, max=3600.0, unit="s",
+                                   doc="forgetting time constant of the clock rate fit "
+                                       "(monotonic s)")
+    clock_envelope_rise_s_per_s: float = param(1e-4, min=0.0, max=0.01, unit="s/s",
+                                               doc="how fast the delay envelope may rise")
+    clock_jump_s: float = param(1.0, min=0.001, max=3600.0, unit="s",
+                                doc="a device time ahead of its model by more than this "
+                                    "(monotonic s), or going backwards, restarts the model")
+    timesync: bool = param(True, doc="exchange MAVLink TIMESYNC with the flight controller")
+    timesync_period_s: float = param(1.0, min=0.05, max=60.0, unit="s")
+    timesync_max_rtt_s: float = param(0.05, min=0.0001, max=5.0, unit="s",
+                                      doc="replies with a longer round trip are not used")
+    timesync_tolerance_s: float = param(0.02, min=0.0, max=10.0, unit="s",
+                                        doc="a TIMESYNC offset further than this from the FC "
+                                            "link's receive-time model is not used for it")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """MAVLink outputs towards the autopilot (rates in Hz of the monotonic clock; 0 = off)."""
+
+    link: str = param("", doc="name of the input link the outputs are sent on; empty = the "
+                              "input with fc = true")
+    system_id: int = param(1, min=1, max=255, doc="our MAVLink system id (the vehicle's)")
+    component_id: int = param(191, min=1, max=255,
+                              doc="our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
+    mavlink1: bool = param(False, doc="send MAVLink 1 frames (no ODOMETRY quality field)")
+    time_base: str = param("monotonic", choices=("monotonic", "fusion"),
+                           doc="clock of time_usec/time_boot_ms and of our TIMESYNC answers: "
+                               "the daemon's monotonic clock, or the fusion timeline (the "
+                               "primary IMU's device clock)")
+    odometry_rate_hz: float = param(50.0, min=0.0, max=500.0, unit="Hz")
+    odometry_frame: str = param("LOCAL_FRD", choices=("LOCAL_FRD", "LOCAL_NED"),
+                                doc="frame_id; child frame is always BODY_FRD")
+    frd_heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg",
+                                   doc="heading of the LOCAL_FRD frame's x axis")
+    estimator_type: str = param("VIO", choices=ESTIMATOR_TYPES,
+                                doc="MAV_ESTIMATOR_TYPE (PX4 takes only UNKNOWN, NAIVE, VISION, "
+                                    "VIO, MOCAP)")
+    origin: tuple[float, float, float] | None = param(
+        None, doc="[lat_deg, lon_deg, h_m] of the local frame origin; default: the first "
+                  "valid position")
+    angular_rate_sigma_radps: float = param(0.005, min=0.0, max=1.0, unit="rad/s",
+                                            doc="1-sigma of the reported body rates")
+    global_position_rate_hz: float = param(10.0, min=0.0, max=100.0, unit="Hz")
+    gps_input_rate_hz: float = param(0.0, min=0.0, max=20.0, unit="Hz",
+                                     doc="GPS_INPUT for ArduPilot GPS1_TYPE=14; 0 = off")
+    gps_input_id: int = param(0, min=0, max=255)
+    gps_input_satellites: int = param(10, min=0, max=254,
+                                      doc="satellites_visible reported in GPS_INPUT")
+    estimator_status_rate_hz: float = param(0.0, min=0.0, max=50.0, unit="Hz")
+    heartbeat_rate_hz: float = param(1.0, min=0.1, max=10.0, unit="Hz")
+    statustext: bool = param(True, doc="STATUSTEXT on mode changes and faults")
+    geoid_undulation_m: float = param(0.0, min=-150.0, max=150.0, unit="m",
+                                      doc="ellipsoid minus MSL height, for MSL altitudes")
+
+    @property
+    def origin_rad(self) -> tuple[float, float, float] | None:
+        """The configured origin as (lat_rad, lon_rad, h_m), or None."""
+        if self.origin is None:
+            return None
+        return (math.radians(self.origin[0]), math.radians(self.origin[1]), self.origin[2])
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """Health log, systemd notification and fault detection."""
+
+    log_period_s: float = param(10.0, min=0.0, max=3600.0, unit="s",
+                                doc="period of the health log line; 0 = off")
+    status_period_s: float = param(2.0, min=0.1, max=600.0, unit="s",
+                                   doc="period of the systemd STATUS= line")
+    source_timeout_s: float = param(1.0, min=0.05, max=600.0, unit="s",
+                                    doc="a source silent this long (monotonic) is reported lost")
+    watchdog_stall_s: float = param(2.0, min=0.1, max=600.0, unit="s",
+                                    doc="received input left unprocessed this long stops the "
+                                        "systemd watchdog pings")
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Recording of every raw input chunk and every output (docs/recorder.md)."""
+
+    enabled: bool = param(False)
+    path: str = param("/var/lib/kns/recordings", doc="directory of the recording files")
+    max_file_mb: float = param(64.0, min=0.01, max=4096.0, unit="MB",
+                               doc="a file is closed and the next begun past this size")
+    max_files: int = param(50, min=1, max=100000,
+                           doc="files kept in the directory; the oldest are removed")
+    outputs: bool = param(True, doc="record the output frames")
+    solutions: bool = param(True, doc="record the solution behind every output (for replay checks)")
+    flush_period_s: float = param(1.0, min=0.05, max=60.0, unit="s")
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """Log output (stderr; the journal under systemd)."""
+
+    level: str = param("INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    format: str = param("auto", choices=("auto", "plain", "timestamped"),
+                        doc="auto: plain under journald (JOURNAL_STREAM set), else timestamped")
+
+
+@dataclass(frozen=True)
+class _ConfigFile:
+    """The top-level tables of the file."""
+
+    input: tuple[InputConfig, ...] = param(doc="[[input]] tables, one per link")
+    fusion: FusionConfig = param(default_factory=FusionConfig)
+    timing: TimingConfig = param(default_factory=TimingConfig)
+    output: OutputConfig = param(default_factory=OutputConfig)
+    health: HealthConfig = param(default_factory=HealthConfig)
+    recorder: RecorderConfig = param(default_factory=RecorderConfig)
+    logging: LoggingConfig = param(default_factory=LoggingConfig)
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The whole validated configuration, plus the text it came from (for recordings)."""
+
+    inputs: tuple[InputConfig, ...]
+    fusion: FusionConfig = FusionConfig()
+    timing: TimingConfig = TimingConfig()
+    output: OutputConfig = OutputConfig()
+    health: HealthConfig = HealthConfig()
+    recorder: RecorderConfig = RecorderConfig()
+    logging: LoggingConfig = LoggingConfig()
+    toml_text: str = dataclasses.field(default="", compare=False, repr=False)
+    source: str = dataclasses.field(default="", compare=False)
+
+    def input(self, name: str) -> InputConfig:
+        """The input called ``name``."""
+        for i in self.inputs:
+            if i.name == name:
+                return i
+        raise KeyError(name)
+
+    @property
+    def output_link(self) -> str | None:
+        """Name of the link the outputs go to, or None when there is none."""
+        if self.output.link:
+            return self.output.link
+        return next((i.name for i in self.inputs if i.fc), None)
+
+
+def _check_url(url: str, key: str) -> None:
+    scheme, _, rest = url.partition(":")
+    where, _, number = rest.rpartition(":")
+    if scheme not in URL_SCHEMES or not where or not number.isdigit():
+        raise ConfigError(f"config key '{key}': expected SCHEME:HOST_OR_PATH:NUMBER with scheme "
+                          f"one of {', '.join(URL_SCHEMES)}, got {url!r}")
+    if scheme != "serial" and not 0 <= int(number) <= 65535:
+        raise ConfigError(f"config key '{key}': port in [0, 65535], got {number}")
+
+
+def _cross_check(f: _ConfigFile) -> None:
+    """Relations between keys that no single declaration can express."""
+    if not f.input:
+        raise ConfigError("config key 'input': expected at least one [[input]] table")
+    names: set[str] = set()
+    fc = []
+    for k, i in enumerate(f.input):
+        base = f"input[{k}]"
+        if not i.name or "/" in i.name or i.name != i.name.strip():
+            raise ConfigError(f"config key '{base}.name': expected a non-empty name without "
+                              f"'/' or surrounding blanks, got {i.name!r}")
+        if i.name in names:
+            raise ConfigError(f"config key '{base}.name': duplicate input name {i.name!r}")
+        names.add(i.name)
+        _check_url(i.url, f"{base}.url")
+        bad = [x for x in i.fused_kinds if x not in PROTOCOL_KINDS[i.protocol]]
+        if bad:
+            raise ConfigError(f"config key '{base}.kinds': protocol {i.protocol!r} provides only "
+                              f"{', '.join(PROTOCOL_KINDS[i.protocol])}, got {bad[0]!r}")
+        if len(set(i.fused_kinds)) != len(i.fused_kinds):
+            raise ConfigError(f"config key '{base}.kinds': duplicate kind in {list(i.kinds)}")
+        if i.fc:
+            if i.protocol != "mavlink":
+                raise ConfigError(f"config key '{base}.fc': the flight-controller link must use "
+                                  f"protocol 'mavlink', got {i.protocol!r}")
+            fc.append(i.name)
+    if len(fc) > 1:
+        raise ConfigError(f"config key 'input[*].fc': at most one flight-controller link, got "
+                          f"{', '.join(fc)}")
+    if not any("imu" in i.fused_kinds for i in f.input):
+        raise ConfigError("config key 'input': no input provides 'imu' (the INS needs one)")
+    out = f.output
+    if out.link:
+        match = [i for i in f.input if i.name == out.link]
+        if not match:
+            raise ConfigError(f"config key 'output.link': expected the name of an input "
+                              f"({', '.join(sorted(names))}), got {out.link!r}")
+        if match[0].protocol != "mavlink":
+            raise ConfigError(f"config key 'output.link': input {out.link!r} is not a mavlink link")
+    if out.origin is not None:
+        lat, lon, _ = out.origin
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            raise ConfigError(f"config key 'output.origin': expected [lat_deg in [-90, 90], "
+                              f"lon_deg in [-180, 180], h_m], got {list(out.origin)}")
+
+
+def parse_config(data: dict, *, text: str = "", source: str = "") -> DaemonConfig:
+    """DaemonConfig from a parsed TOML table; ConfigError naming the key on any fault."""
+    if not isinstance(data, dict):
+        raise ConfigError("config: expected a TOML table")
+    f = build(_ConfigFile, data)
+    _cross_check(f)
+    return DaemonConfig(inputs=f.input, fusion=f.fusion, timing=f.timing, output=f.output,
+                        health=f.health, recorder=f.recorder, logging=f.logging,
+                        toml_text=text, source=source)
+
+
+def parse_config_text(text: str, source: str = "<text>") -> DaemonConfig:
+    """DaemonConfig from TOML text."""
+    import tomllib
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: TOML syntax error: {exc}") from exc
+    return parse_config(data, text=text, source=source)
+
+
+def load_config(path) -> DaemonConfig:
+    """DaemonConfig from a TOML file; ConfigError naming the file or the key on any fault."""
+    p = Path(path)
+    data = load_toml(p)
+    return parse_config(data, text=p.read_text(), source=str(p))
+
+
+# --- reference documentation -------------------------------------------------------------
+def _type_name(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _type_name(args[0]) + " or none"
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"list of {_type_name(args[0])}"
+        return "list [" + ", ".join(_type_name(a) for a in args) + "]"
+    return {float: "float", int: "integer", bool: "bool", str: "string"}.get(tp, str(tp))
+
+
+def config_keys(cls=_ConfigFile, prefix: str = ""):
+    """Yield (key path, type, default, range, unit, doc) of every leaf key under ``cls``."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        tp = hints[f.name]
+        key = f"{prefix}{f.name}"
+        inner = tp
+        if typing.get_origin(tp) is tuple and typing.get_args(tp)[-1] is Ellipsis:
+            inner = typing.get_args(tp)[0]
+        if dataclasses.is_dataclass(inner):
+            sub = f"{key}[]." if inner is not tp else f"{key}."
+            yield from config_keys(inner, sub)
+            continue
+        meta = f.metadata
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = "(required)"
+        lo, hi = meta.get("min"), meta.get("max")
+        if meta.get("choices"):
+            rng = " / ".join(str(c) for c in meta["choices"])
+        elif lo is not None or hi is not None:
+            rng = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+        else:
+            rng = ""
+        yield key, _type_name(tp), default, rng, meta.get("unit", ""), meta.get("doc", "")
+
+
+def config_reference_markdown() -> str:
+    """A markdown table of every key (the reference part of docs/config.md)."""
+    def show(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return f'"{v}"' if v != "(required)" else v
+        if isinstance(v, tuple):
+            return "[" + ", ".join(show(x) for x in v) + "]"
+        if v is None:
+            return "none"
+        return repr(v)
+    rows = ["| key | type | default | range / choices | unit | meaning |",
+            "|---|---|---|---|---|---|"]
+    for key, tp, default, rng, unit, doc in config_keys():
+        rows.append(f"| `{key}` | {tp} | {show(default)} | {rng} | {unit} | {doc} |")
+    return "\n".join(rows) + "\n"

@@ -1,0 +1,350 @@
+"""MAVLink outputs towards the autopilot (SPEC 4.2): NavSolution -> frames.
+
+Streams (each at its configured rate on the monotonic clock, all triggered by the primary
+IMU's arrivals so that every output carries the state predicted to the newest IMU sample):
+
+- ``ODOMETRY``: ``frame_id`` LOCAL_FRD (earth-fixed, x along ``frd_heading_deg``, default
+  north: then identical to NED) or LOCAL_NED; ``child_frame_id`` BODY_FRD. Position in the
+  frame from the origin (configured, or the first valid position), m; quaternion of the
+  body in the frame (w, x, y, z); velocity and body rates in the body frame (m/s, rad/s);
+  ``pose_covariance`` over (x, y, z, roll, pitch, yaw) and ``velocity_covariance`` over
+  (vx, vy, vz, rollspeed, pitchspeed, yawspeed), each the 21-element row-major upper
+  triangle of the 6x6 matrix (first element NaN when the filter does not estimate the
+  block); ``reset_counter`` = the core's counter + one per resumption after a quiet
+  spell, mod 256; ``quality`` 0-100; ``estimator_type`` as configured. Not sent while the
+  solution is invalid.
+- ``GLOBAL_POSITION_INT`` (lat/lon degE7, alt mm MSL, relative_alt mm above the origin,
+  velocity cm/s NED, heading cdeg), not sent while invalid.
+- ``GPS_INPUT`` (optional, ArduPilot ``GPS1_TYPE=14``) with accuracies from the
+  covariance and GPS week time from the wall clock; ``ESTIMATOR_STATUS`` (optional).
+- ``HEARTBEAT`` (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, our component id),
+  ``STATUSTEXT`` (split into 50-byte chunks with id/chunk_seq), ``TIMESYNC``.
+
+The message set and the frames are plain data here, so autopilot profiles (ArduPilot,
+PX4) are a matter of configuration values (docs/config.md).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .nav.earth import ned_offset_m
+
+MODE_NUMBER = {"align": 0, "inertial": 1, "gnss": 2, "rvs": 3}
+SEVERITY = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4,
+            "notice": 5, "info": 6, "debug": 7}
+STATUSTEXT_CHUNK = 50
+GPS_EPOCH_UNIX_S = 315964800.0
+GPS_LEAP_S = 18.0                      # GPS - UTC since 2017-01-01
+_I16 = 32767
+
+
+def upper_triangle(m: np.ndarray) -> list[float]:
+    """The 21 row-major upper-triangle elements of a 6x6 matrix (MAVLink covariance order)."""
+    return [float(m[i, j]) for i in range(6) for j in range(i, 6)]
+
+
+def from_upper_triangle(u) -> np.ndarray:
+    """The symmetric 6x6 matrix of a 21-element row-major upper triangle."""
+    m = np.empty((6, 6))
+    k = 0
+    for i in range(6):
+        for j in range(i, 6):
+            m[i, j] = m[j, i] = u[k]
+            k += 1
+    return m
+
+
+def _rz(angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def quat_to_dcm(q) -> np.ndarray:
+    """C_nb of a unit quaternion q_nb (w, x, y, z)."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def euler_from_psi_jacobian(euler_rad) -> np.ndarray:
+    """d(roll, pitch, yaw) / d(psi_n): Euler-angle errors of a small rotation psi (rad) of
+    the attitude about the NED axes. psi_n = M d(euler) with M's columns the NED directions
+    of the roll (body x), pitch (once-yawed y) and yaw (down) axes."""
+    _, pitch, yaw = euler_rad
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    m = np.array([[cy * cp, -sy, 0.0],
+                  [sy * cp, cy, 0.0],
+                  [-sp, 0.0, 1.0]])
+    return np.linalg.inv(m)
+
+
+def _skew(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def pose_covariance(sol, R_fn: np.ndarray) -> np.ndarray:
+    """6x6 covariance of (x, y, z in the output frame (m), roll, pitch, yaw (rad)); NaN
+    everywhere when the filter does not estimate position or attitude."""
+    p_pos, p_psi = np.asarray(sol.cov_pos_ned_m2), np.asarray(sol.cov_att_rad2)
+    out = np.zeros((6, 6))
+    if not (np.isfinite(p_pos).all() and np.isfinite(p_psi).all()):
+        out[:] = np.nan
+        return out
+    out[:3, :3] = R_fn @ p_pos @ R_fn.T
+    J = euler_from_psi_jacobian(sol.euler_rad)
+    out[3:, 3:] = J @ p_psi @ J.T
+    return out
+
+
+def velocity_covariance(sol, C_bn: np.ndarray, v_b, rate_sigma_radps: float) -> np.ndarray:
+    """6x6 covariance of (body-frame velocity (m/s), body rates (rad/s)): the NED velocity
+    covariance rotated to the body, plus the attitude uncertainty's share
+    ``[v_b x] C_bn P_psi C_nb [v_b x]^T``; rates with ``rate_sigma_radps``."""
+    p_v, p_psi = np.asarray(sol.cov_vel_ned_m2ps2), np.asarray(sol.cov_att_rad2)
+    out = np.zeros((6, 6))
+    if not np.isfinite(p_v).all():
+        out[:] = np.nan
+        return out
+    pv_b = C_bn @ p_v @ C_bn.T
+    if np.isfinite(p_psi).all():
+        S = _skew(v_b) @ C_bn
+        pv_b = pv_b + S @ p_psi @ S.T
+    out[:3, :3] = pv_b
+    out[3:, 3:] = np.eye(3) * rate_sigma_radps ** 2
+    return out
+
+
+def sigma_h_v(sol) -> tuple[float, float]:
+    """Horizontal (per axis, rms of N and E) and vertical 1-sigma of position, m (NaN if unknown)."""
+    p = np.asarray(sol.cov_pos_ned_m2)
+    return (math.sqrt(max(0.5 * (p[0, 0] + p[1, 1]), 0.0)) if np.isfinite(p[:2, :2]).all()
+            else math.nan,
+            math.sqrt(max(p[2, 2], 0.0)) if np.isfinite(p[2, 2]) else math.nan)
+
+
+def gps_week_time(unix_s: float) -> tuple[int, int]:
+    """(GPS week, ms of week) of a Unix time (UTC), with the current leap seconds."""
+    gps_s = unix_s - GPS_EPOCH_UNIX_S + GPS_LEAP_S
+    week = int(gps_s // 604800.0)
+    return week, int(round((gps_s - week * 604800.0) * 1e3)) % 604800000
+
+
+def _clamp_i16(x: float) -> int:
+    return max(-_I16, min(_I16, int(round(x))))
+
+
+@dataclass
+class _Stream:
+    period_s: float
+    next_s: float = -math.inf
+
+    def due(self, t_mono_s: float) -> bool:
+        """Whether a message is due at ``t_mono_s``; phase-locked to the rate, with a quarter
+        period of tolerance for arrival jitter and a restart after a gap."""
+        if self.period_s <= 0.0 or t_mono_s < self.next_s - 0.25 * self.period_s:
+            return False
+        self.next_s = (self.next_s + self.period_s if t_mono_s < self.next_s + self.period_s
+                       else t_mono_s + self.period_s)
+        return True
+
+
+@dataclass
+class OutputCounters:
+    """Messages built per stream, and ODOMETRY withheld while the solution was invalid."""
+
+    sent: dict = field(default_factory=dict)
+    suppressed_invalid: int = 0
+    quiet_episodes: int = 0
+
+    def count(self, name: str) -> None:
+        self.sent[name] = self.sent.get(name, 0) + 1
+
+
+class MavlinkOutput:
+    """Builds the output frames from solutions; owns the rates, the origin, the quiet
+    logic and the MAVLink sequence numbers. No I/O: frames are returned as bytes."""
+
+    def __init__(self, cfg, *, wall_clock: Callable[[], float] = time.time) -> None:
+        self.cfg = cfg
+        self.mav = mavlink.MAVLink(None, srcSystem=cfg.system_id, srcComponent=cfg.component_id)
+        self._wall_clock = wall_clock
+        self.origin: tuple[float, float, float] | None = cfg.origin_rad
+        frame = cfg.odometry_frame
+        self.frame_id = mavlink.MAV_FRAME_LOCAL_FRD if frame == "LOCAL_FRD" else mavlink.MAV_FRAME_LOCAL_NED
+        self.child_frame_id = mavlink.MAV_FRAME_BODY_FRD
+        heading = math.radians(cfg.frd_heading_deg) if frame == "LOCAL_FRD" else 0.0
+        self._R_fn = _rz(-heading)                # NED -> output frame
+        self._q_fn = (math.cos(-heading / 2), 0.0, 0.0, math.sin(-heading / 2))
+        self.estimator_type = getattr(mavlink, f"MAV_ESTIMATOR_TYPE_{cfg.estimator_type}")
+        self._streams = {"ODOMETRY": _Stream(_period(cfg.odometry_rate_hz)),
+                         "GLOBAL_POSITION_INT": _Stream(_period(cfg.global_position_rate_hz)),
+                         "GPS_INPUT": _Stream(_period(cfg.gps_input_rate_hz)),
+                         "ESTIMATOR_STATUS": _Stream(_period(cfg.estimator_status_rate_hz))}
+        self._builders = {"ODOMETRY": self.odometry, "GLOBAL_POSITION_INT": self.global_position_int,
+                          "GPS_INPUT": self.gps_input, "ESTIMATOR_STATUS": self.estimator_status}
+        self.counters = OutputCounters()
+        self._quiet = False
+        self.reset_bumps = 0
+        self._statustext_id = 0
+        self.ever_valid = False
+
+    # --- framing -------------------------------------------------------------------------
+    def pack(self, msg) -> bytes:
+        """Frame bytes of ``msg`` (advances the sequence number)."""
+        data = msg.pack(self.mav, force_mavlink1=self.cfg.mavlink1)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.counters.count(msg.get_type())
+        return data
+
+    # --- solution streams ---------------------------------------------------------------
+    def due(self, t_mono_s: float) -> list[str]:
+        """Names of the solution streams due at ``t_mono_s`` (advances their schedule)."""
+        return [name for name, s in self._streams.items() if s.due(t_mono_s)]
+
+    def frames(self, sol, names: list[str], time_usec: int) -> list[bytes]:
+        """Frames of the streams ``names`` for solution ``sol`` stamped ``time_usec``.
+        Position streams stay quiet while ``sol`` is invalid."""
+        if not sol.valid:
+            if "ODOMETRY" in names:
+                self.counters.suppressed_invalid += 1
+                if not self._quiet and self.ever_valid:
+                    self._quiet = True
+                    self.counters.quiet_episodes += 1
+            return []
+        if self._quiet:
+            self._quiet = False
+            self.reset_bumps += 1            # resuming after a quiet spell: a discontinuity
+        self.ever_valid = True
+        if self.origin is None:
+            self.origin = (sol.lat_rad, sol.lon_rad, sol.h_m)
+        return [self.pack(self._builders[n](sol, time_usec)) for n in names]
+
+    def reset_counter(self, sol) -> int:
+        """ODOMETRY reset_counter for ``sol``: the core's resets plus our resumptions."""
+        return (int(sol.reset_counter) + self.reset_bumps) & 0xFF
+
+    def local_position(self, sol) -> np.ndarray:
+        """Position (m) in the ODOMETRY frame relative to the origin."""
+        lat0, lon0, h0 = self.origin
+        p_ned = ned_offset_m(sol.lat_rad, sol.lon_rad, sol.h_m, lat0, lon0, h0)
+        return self._R_fn @ p_ned
+
+    def odometry(self, sol, time_usec: int):
+        """ODOMETRY message of ``sol`` (see the module docstring)."""
+        cfg = self.cfg
+        C_nb = quat_to_dcm(sol.q_nb)
+        C_bn = C_nb.T
+        v_b = C_bn @ np.asarray(sol.v_n_mps)
+        pos = self.local_position(sol)
+        q = _qmul(self._q_fn, sol.q_nb)
+        pose = pose_covariance(sol, self._R_fn)
+        vel = velocity_covariance(sol, C_bn, v_b, cfg.angular_rate_sigma_radps)
+        w = sol.omega_b_radps
+        return self.mav.odometry_encode(
+            time_usec, self.frame_id, self.child_frame_id, float(pos[0]), float(pos[1]),
+            float(pos[2]), [float(x) for x in q], float(v_b[0]), float(v_b[1]), float(v_b[2]),
+            float(w[0]), float(w[1]), float(w[2]), upper_triangle(pose), upper_triangle(vel),
+            self.reset_counter(sol), self.estimator_type, int(max(0, min(100, sol.quality))))
+
+    def global_position_int(self, sol, time_usec: int):
+        """GLOBAL_POSITION_INT of ``sol``."""
+        h_msl = sol.h_m - self.cfg.geoid_undulation_m
+        vn, ve, vd = sol.v_n_mps
+        hdg = math.degrees(sol.euler_rad[2]) % 360.0
+        return self.mav.global_position_int_encode(
+            (time_usec // 1000) & 0xFFFFFFFF, int(round(math.degrees(sol.lat_rad) * 1e7)),
+            int(round(math.degrees(sol.lon_rad) * 1e7)), int(round(h_msl * 1e3)),
+            int(round((sol.h_m - self.origin[2]) * 1e3)), _clamp_i16(vn * 100.0),
+            _clamp_i16(ve * 100.0), _clamp_i16(vd * 100.0), int(round(hdg * 100.0)) % 36000)
+
+    def gps_input(self, sol, time_usec: int):
+        """GPS_INPUT of ``sol`` (KNS as a GNSS receiver for ArduPilot GPS1_TYPE=14).
+        HDOP/VDOP are the position sigmas in metres (a unit-UERE reading)."""
+        sig_h, sig_v = sigma_h_v(sol)
+        p_v = np.asarray(sol.cov_vel_ned_m2ps2)
+        sig_vel = math.sqrt(max(float(np.nanmean(np.diag(p_v))), 0.0)) if np.isfinite(
+            np.diag(p_v)).any() else 0.0
+        ignore = 0
+        if not math.isfinite(sig_h):
+            ignore |= mavlink.GPS_INPUT_IGNORE_FLAG_HORIZONTAL_ACCURACY
+            sig_h = 0.0
+        if not math.isfinite(sig_v):
+            ignore |= mavlink.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY
+            sig_v = 0.0
+        week, week_ms = gps_week_time(self._wall_clock())
+        vn, ve, vd = sol.v_n_mps
+        return self.mav.gps_input_encode(
+            time_usec, self.cfg.gps_input_id, ignore, week_ms, week, mavlink.GPS_FIX_TYPE_3D_FIX,
+            int(round(math.degrees(sol.lat_rad) * 1e7)), int(round(math.degrees(sol.lon_rad) * 1e7)),
+            sol.h_m - self.cfg.geoid_undulation_m, max(sig_h, 0.5), max(sig_v, 0.5), vn, ve, vd,
+            sig_vel, sig_h, sig_v, self.cfg.gps_input_satellites)
+
+    def estimator_status(self, sol, time_usec: int):
+        """ESTIMATOR_STATUS of ``sol``: flags from the mode, accuracies from the covariance
+        (test ratios are not reported by the core yet: 0)."""
+        m = mavlink
+        flags = (m.ESTIMATOR_ATTITUDE | m.ESTIMATOR_VELOCITY_HORIZ | m.ESTIMATOR_VELOCITY_VERT
+                 | m.ESTIMATOR_POS_HORIZ_REL | m.ESTIMATOR_PRED_POS_HORIZ_REL)
+        if sol.mode == "gnss":
+            flags |= m.ESTIMATOR_POS_HORIZ_ABS | m.ESTIMATOR_POS_VERT_ABS | m.ESTIMATOR_PRED_POS_HORIZ_ABS
+        elif sol.mode == "rvs":
+            flags |= m.ESTIMATOR_POS_VERT_AGL
+        sig_h, sig_v = sigma_h_v(sol)
+        return self.mav.estimator_status_encode(
+            time_usec, flags, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            sig_h if math.isfinite(sig_h) else 0.0, sig_v if math.isfinite(sig_v) else 0.0)
+
+    # --- link-level messages -------------------------------------------------------------
+    def heartbeat(self, mode: str | None, valid: bool) -> bytes:
+        """HEARTBEAT: our type and component; custom_mode = the mode number (align 0,
+        inertial 1, gnss 2, rvs 3); system_status BOOT before alignment, CALIBRATING while
+        aligning, ACTIVE while valid, CRITICAL when invalid after having been valid."""
+        m = mavlink
+        if mode is None:
+            status = m.MAV_STATE_BOOT
+        elif valid:
+            status = m.MAV_STATE_ACTIVE
+        elif mode == "align" and not self.ever_valid:
+            status = m.MAV_STATE_CALIBRATING
+        else:
+            status = m.MAV_STATE_CRITICAL
+        msg = self.mav.heartbeat_encode(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID,
+                                        0, MODE_NUMBER.get(mode, 0), status)
+        return self.pack(msg)
+
+    def statustext(self, text: str, severity: str = "info") -> list[bytes]:
+        """STATUSTEXT frames of ``text``: one when it fits 50 bytes, else 50-byte chunks
+        sharing one id (MAVLink 2 extension fields id / chunk_seq)."""
+        raw = text.encode("utf-8", "replace")
+        sev = SEVERITY[severity]
+        if len(raw) <= STATUSTEXT_CHUNK:
+            return [self.pack(self.mav.statustext_encode(sev, raw))]
+        self._statustext_id = self._statustext_id % 65535 + 1
+        chunks = [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)]
+        return [self.pack(self.mav.statustext_encode(sev, c, self._statustext_id, k))
+                for k, c in enumerate(chunks)]
+
+    def timesync(self, tc1_ns: int, ts1_ns: int) -> bytes:
+        """TIMESYNC frame (a request when ``tc1_ns`` is 0, else an answer)."""
+        return self.pack(self.mav.timesync_encode(int(tc1_ns), int(ts1_ns)))
+
+
+def _period(rate_hz: float) -> float:
+    return 1.0 / rate_hz if rate_hz > 0 else 0.0
+
+
+def _qmul(a, b) -> tuple[float, float, float, float]:
+    a0, a1, a2, a3 = a
+    b0, b1, b2, b3 = b
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)

@@ -1,0 +1,481 @@
+"""Time alignment: every source's device clock onto the fusion timeline, a reorder window
+so that samples reach the fusion core in valid-time order, and the output predictor that
+carries the (delayed) solution forward to the newest IMU sample.
+
+Clocks and the timeline
+-----------------------
+- The **fusion timeline** is the primary IMU's device time (s), plus a constant ``epoch_s``
+  that changes only when that clock restarts, so the timeline never runs backwards. The
+  mechanization integrates over the samples' own ``dt_s``, so the timeline runs at the
+  vehicle's pace whatever the clock rates of the link (``kns emulate --speedup K``).
+- Every **clock domain** (inputs naming the same ``clock`` share one) has a
+  :class:`ClockModel` mapping device time to the daemon's monotonic clock,
+  ``t_mono = y_c + b (t_dev - x_c) + rise (t_last - y_c)``: the rate ``b`` (monotonic s per
+  device s) by exponentially forgetting least squares on all (device time, receive time)
+  pairs; the offset by the lower envelope of the receive times, anchored on the fastest
+  recent sample ``(x_c, y_c)`` and allowed to rise slowly (a delay can only add time).
+- A sample of another domain reaches the timeline through the monotonic clock:
+  ``t = P.to_device(D.to_mono(t_dev)) + epoch_s`` with ``P`` the primary IMU's domain; a
+  sample of the primary domain maps exactly, ``t = t_dev + epoch_s``. Then the input's
+  configured latency for its kind is subtracted.
+- MAVLink ``TIMESYNC`` replies give two-way offsets of the flight controller's clock
+  (:class:`TimesyncEstimator`); when they agree with the FC link's receive-time model they
+  also anchor its offset (a two-way sample has no transport delay).
+
+Reorder window
+--------------
+Samples wait in a heap keyed by their fusion time and are released once the newest primary
+IMU sample is ``reorder_window_s`` (monotonic) ahead of them. A sample arriving behind the
+core is fused at the core's time if it is less than ``late_drop_s`` late, else dropped;
+both are counted.
+
+Everything here is pure computation on the times handed in (no clock reads), so the live
+daemon and ``kns replay`` make the same decisions from the same input.
+"""
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from drivers.samples import ImuSample, TimeSync
+
+from .nav.attitude import quat_to_euler
+from .nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2, radii_scalar_m
+
+log = logging.getLogger(__name__)
+
+
+class ClockModel:
+    """Device clock -> monotonic clock of one clock domain (see the module docstring).
+
+    ``tau_s``: forgetting time constant of the rate fit, monotonic s; ``rise_s_per_s``: how
+    fast the envelope may rise; ``jump_s``: a sample earlier than the envelope by more than
+    this (monotonic s), or a device time going back by more than this, restarts the model;
+    ``rate0``: the rate assumed until the samples span ``min_span_s`` of device time.
+    """
+
+    def __init__(self, name: str, *, tau_s: float = 30.0, rise_s_per_s: float = 1e-4,
+                 jump_s: float = 1.0, rate0: float = 1.0, min_span_s: float = 0.05) -> None:
+        self.name = name
+        self.tau_s = tau_s
+        self.rise_s_per_s = rise_s_per_s
+        self.jump_s = jump_s
+        self.min_span_s = min_span_s
+        self.rate = rate0                # monotonic s per device s
+        self.restarts = 0
+        self.observations = 0
+        self._rate_fitted = False
+        self._start(None)
+
+    def _start(self, first: tuple[float, float] | None) -> None:
+        self._x0 = self._y0 = 0.0
+        self._n = 0
+        self._w = self._mx = self._my = self._cxx = self._cxy = 0.0
+        self._x_max = -math.inf
+        self._y_last = 0.0
+        self._xc = self._yc = 0.0
+        if first is not None:
+            self._x0, self._y0 = first
+
+    @property
+    def ready(self) -> bool:
+        """Whether the model has seen a sample since it (re)started."""
+        return self._n > 0
+
+    def _envelope(self, x: float) -> float:
+        """Envelope at device x (relative), at the latest receive time (relative)."""
+        return self._yc + self.rate * (x - self._xc) + self.rise_s_per_s * (self._y_last - self._yc)
+
+    def observe(self, t_dev_s: float, t_mono_s: float) -> bool:
+        """One (device time, receive time) pair; True if it restarted the model."""
+        self.observations += 1
+        restarted = False
+        if self._n:
+            x, y = t_dev_s - self._x0, t_mono_s - self._y0
+            residual = y - self._envelope(x)
+            if x < self._x_max - self.jump_s / self.rate or (
+                    self._rate_fitted and residual < -self.jump_s):
+                self.restarts += 1
+                restarted = True
+                log.warning("clock %s: device time jumped (%.3f s device, %+.3f s against the "
+                            "model); restarting its clock model", self.name, x - self._x_max,
+                            residual)
+        if not self._n or restarted:
+            self._start((t_dev_s, t_mono_s))
+        x, y = t_dev_s - self._x0, t_mono_s - self._y0
+        dy = y - self._y_last if self._n else 0.0
+        lam = math.exp(-dy / self.tau_s) if dy > 0.0 else 1.0
+        self._w = lam * self._w + 1.0
+        dx = x - self._mx
+        self._mx += dx / self._w
+        self._my += (y - self._my) / self._w
+        self._cxx = lam * self._cxx + dx * (x - self._mx)
+        self._cxy = lam * self._cxy + dx * (y - self._my)
+        if self._cxx > self.min_span_s ** 2 * self._w / 12.0 and self._cxy > 0.0:
+            self.rate = self._cxy / self._cxx
+            self._rate_fitted = True
+        self._y_last = max(self._y_last, y)
+        if not self._n or y <= self._envelope(x):
+            self._xc, self._yc = x, y
+        self._x_max = max(self._x_max, x)
+        self._n += 1
+        return restarted
+
+    def observe_pair(self, t_dev_s: float, t_mono_s: float) -> None:
+        """A two-way (TIMESYNC) pair: device time and the monotonic time it corresponds to.
+        It moves the offset anchor when it lies below the envelope; the rate is untouched."""
+        if not self._n:
+            return
+        x, y = t_dev_s - self._x0, t_mono_s - self._y0
+        if y <= self._envelope(x):
+            self._xc, self._yc = x, y
+
+    def to_mono(self, t_dev_s: float) -> float:
+        """Monotonic time (s) of device time ``t_dev_s``."""
+        return self._y0 + self._envelope(t_dev_s - self._x0)
+
+    def to_device(self, t_mono_s: float) -> float:
+        """Device time (s) of monotonic time ``t_mono_s``."""
+        y = t_mono_s - self._y0 - self.rise_s_per_s * (self._y_last - self._yc)
+        return self._x0 + self._xc + (y - self._yc) / self.rate
+
+    def summary(self) -> dict:
+        """Rate, offset at the anchor and counts, for the health report."""
+        return {"rate": self.rate, "rate_fitted": self._rate_fitted,
+                "offset_s": (self._y0 + self._yc) - (self._x0 + self._xc),
+                "restarts": self.restarts, "observations": self.observations}
+
+
+@dataclass
+class TimesyncEstimator:
+    """Two-way MAVLink TIMESYNC with one peer: its clock against our monotonic clock.
+
+    Our request carries ``ts1`` = our monotonic ns; the reply echoes it with ``tc1`` = the
+    peer's clock ns, so ``rtt = t_rx - ts1`` and the peer's ``tc1`` corresponds to our
+    ``ts1 + rtt/2``."""
+
+    max_rtt_s: float = 0.05
+    replies: int = 0
+    rejected: int = 0
+    offset_s: float = math.nan          # peer clock minus our monotonic clock, s
+    rtt_s: float = math.nan
+
+    def reply(self, s: TimeSync) -> tuple[float, float] | None:
+        """(peer time s, our monotonic time s) of a reply, or None if unusable."""
+        rtt = s.t_rx_s - s.ts1_ns * 1e-9
+        if not 0.0 <= rtt <= self.max_rtt_s:
+            self.rejected += 1
+            return None
+        self.replies += 1
+        t_peer, t_mono = s.tc1_ns * 1e-9, s.ts1_ns * 1e-9 + 0.5 * rtt
+        self.offset_s, self.rtt_s = t_peer - t_mono, rtt
+        return t_peer, t_mono
+
+
+KIND_OF = {"ImuSample": "imu", "GnssFix": "gnss", "RadarAltitude": "radar",
+           "DopplerVelocity": "doppler"}
+
+
+@dataclass(frozen=True)
+class SourceTiming:
+    """What the aligner needs of one input: its clock domain, timestamp use, latencies."""
+
+    domain: str
+    receive_timestamps: bool
+    latency_s: dict[str, float]
+
+
+class TimeAligner:
+    """Maps samples onto the fusion timeline and releases them in valid-time order.
+
+    ``inputs``: link name -> :class:`SourceTiming`. Counts in :attr:`counters`.
+    """
+
+    def __init__(self, cfg, inputs: dict[str, SourceTiming]) -> None:
+        self.cfg = cfg
+        self.inputs = inputs
+        self.domains: dict[str, ClockModel] = {}
+        self.timesync: dict[str, TimesyncEstimator] = {}
+        self.primary_source: str | None = cfg.primary_imu or None
+        self._primary_locked = False
+        self.primary_domain: str | None = None
+        self.epoch_s = 0.0
+        self.t_head_s: float | None = None      # newest primary IMU sample, fusion s
+        self.t_core_s = -math.inf               # last released, fusion s
+        self._t_primary_dev: float | None = None
+        self._heap: list = []
+        self._seq = 0
+        self.predictor = OutputPredictor()
+        self.counters = {"released": 0, "late_fused": 0, "late_dropped": 0, "no_timeline": 0,
+                         "imu_secondary": 0, "imu_not_increasing": 0, "forced": 0,
+                         "timeline_restarts": 0, "timesync_used": 0,
+                         "timesync_inconsistent": 0}
+        self._warned: set[str] = set()
+
+    # --- clocks --------------------------------------------------------------------------
+    def domain(self, name: str) -> ClockModel:
+        """The clock model of domain ``name`` (created on first use)."""
+        m = self.domains.get(name)
+        if m is None:
+            c = self.cfg
+            m = self.domains[name] = ClockModel(name, tau_s=c.clock_fit_tau_s,
+                                                rise_s_per_s=c.clock_envelope_rise_s_per_s,
+                                                jump_s=c.clock_jump_s)
+        return m
+
+    @property
+    def primary_clock(self) -> ClockModel | None:
+        """The primary IMU's clock model, once the primary IMU was heard."""
+        return self.domains.get(self.primary_domain) if self.primary_domain else None
+
+    def fusion_to_mono(self, t_s: float) -> float:
+        """Monotonic time of fusion time ``t_s``."""
+        return self.primary_clock.to_mono(t_s - self.epoch_s)
+
+    def mono_to_fusion(self, t_mono_s: float) -> float:
+        """Fusion time of monotonic time ``t_mono_s``."""
+        return self.primary_clock.to_device(t_mono_s) + self.epoch_s
+
+    def _warn_once(self, key: str, msg: str, *args) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(msg, *args)
+
+    # --- samples -------------------------------------------------------------------------
+    def add(self, link: str, sample) -> str:
+        """Map one decoded sample of ``link`` onto the timeline and queue it.
+
+        Returns what happened: ``"primary"`` (the primary IMU: the timeline advanced),
+        ``"queued"``, or the counter name of why it was not queued."""
+        src = self.inputs[link]
+        kind = KIND_OF[type(sample).__name__]
+        dom = self.domain(src.domain)
+        if kind == "imu":
+            if self.primary_source is None and sample.valid:
+                self.primary_source = sample.source
+            if sample.source != self.primary_source:
+                self.counters["imu_secondary"] += 1
+                if not src.receive_timestamps:
+                    dom.observe(sample.t_device_s, sample.t_rx_s)
+                return "imu_secondary"
+            if not self._primary_locked:
+                self._primary_locked = True
+                self.primary_domain = src.domain
+                log.info("primary IMU: %s (clock domain %s); the fusion timeline is its "
+                         "device time", sample.source, src.domain)
+            return self._add_primary(src, dom, sample)
+        if not src.receive_timestamps:
+            dom.observe(sample.t_device_s, sample.t_rx_s)
+        p = self.primary_clock
+        if p is None or not p.ready:
+            self.counters["no_timeline"] += 1
+            return "no_timeline"
+        if src.receive_timestamps:
+            t = self.mono_to_fusion(sample.t_rx_s)
+        elif src.domain == self.primary_domain:
+            t = sample.t_device_s + self.epoch_s
+        else:
+            t = self.mono_to_fusion(dom.to_mono(sample.t_device_s))
+        t -= src.latency_s[kind]
+        if t < self.t_core_s:
+            late_mono_s = (self.t_core_s - t) * p.rate
+            if late_mono_s > self.cfg.late_drop_s:
+                self.counters["late_dropped"] += 1
+                self._warn_once(f"late:{sample.source}", "%s: sample %.3f s (monotonic) behind "
+                                "the fusion core: dropped (counted in late_dropped)",
+                                sample.source, late_mono_s)
+                return "late_dropped"
+            self.counters["late_fused"] += 1
+            t = self.t_core_s
+        self._push(t, sample)
+        return "queued"
+
+    def _add_primary(self, src: SourceTiming, dom: ClockModel, s: ImuSample) -> str:
+        if src.receive_timestamps:
+            t_dev = s.t_rx_s
+            dom.observe(t_dev, t_dev)
+        else:
+            t_dev = s.t_device_s
+            if dom.observe(t_dev, s.t_rx_s) and self.t_head_s is not None:
+                # the IMU's clock restarted: the timeline continues where it was
+                step = s.dt_s if s.dt_s else 0.0
+                self.epoch_s = self.t_head_s + step - t_dev
+                self._t_primary_dev = None
+                self.counters["timeline_restarts"] += 1
+                log.warning("primary IMU %s: device clock restarted; fusion timeline continued "
+                            "at %.3f s", s.source, self.t_head_s)
+        if self._t_primary_dev is not None and t_dev <= self._t_primary_dev:
+            self.counters["imu_not_increasing"] += 1
+            return "imu_not_increasing"
+        self._t_primary_dev = t_dev
+        t = t_dev + self.epoch_s - src.latency_s["imu"]
+        if self.t_head_s is not None and t <= self.t_head_s:
+            self.counters["imu_not_increasing"] += 1
+            return "imu_not_increasing"
+        self.t_head_s = t
+        self.predictor.add(t, s)
+        self._push(t, s)
+        return "primary"
+
+    def _push(self, t: float, sample) -> None:
+        self._seq += 1
+        heapq.heappush(self._heap, (t, self._seq, sample))
+
+    def release(self) -> list[tuple[float, object]]:
+        """Samples due for the fusion core, (fusion time, sample) in non-decreasing time."""
+        heap = self._heap
+        if not heap or self.t_head_s is None:
+            return []
+        p = self.primary_clock
+        horizon = self.t_head_s - self.cfg.reorder_window_s / p.rate
+        out = []
+        while heap and (heap[0][0] <= horizon or len(heap) > self.cfg.max_pending):
+            if heap[0][0] > horizon:
+                self.counters["forced"] += 1
+            t, _, sample = heapq.heappop(heap)
+            out.append((t, sample))
+        if out:
+            self.t_core_s = out[-1][0]
+            self.counters["released"] += len(out)
+            self.predictor.released(self.t_core_s)
+        return out
+
+    @property
+    def pending(self) -> int:
+        """Samples waiting in the reorder window."""
+        return len(self._heap)
+
+    # --- TIMESYNC ------------------------------------------------------------------------
+    def timesync_reply(self, link: str, s: TimeSync) -> None:
+        """A TIMESYNC reply from the peer on ``link`` (``tc1_ns`` != 0)."""
+        est = self.timesync.get(link)
+        if est is None:
+            est = self.timesync[link] = TimesyncEstimator(self.cfg.timesync_max_rtt_s)
+        pair = est.reply(s)
+        if pair is None:
+            return
+        dom = self.domain(self.inputs[link].domain)
+        if not dom.ready:
+            return
+        t_peer, t_mono = pair
+        residual = t_mono - dom.to_mono(t_peer)
+        if abs(residual) <= self.cfg.timesync_tolerance_s:
+            dom.observe_pair(t_peer, t_mono)
+            self.counters["timesync_used"] += 1
+        else:
+            self.counters["timesync_inconsistent"] += 1
+            self._warn_once(f"timesync:{link}", "%s: TIMESYNC clock differs from the clock of "
+                            "its messages by %.3f s: not used for their alignment", link,
+                            residual)
+
+
+class OutputPredictor:
+    """Carries the fusion core's solution forward over the primary IMU samples that are
+    still in the reorder window, to the newest one (an output predictor: the outputs add
+    no latency). A short strapdown integration in NED (attitude, velocity with gravity,
+    Coriolis and transport rate, position); over the window (tens of ms) its errors are
+    far below the solution's."""
+
+    def __init__(self) -> None:
+        self._pending: deque = deque()     # (t_s, dtheta_b_rad, dv_b_mps, dt_s, omega_b_radps)
+
+    def add(self, t_s: float, s: ImuSample) -> None:
+        """A primary IMU sample at fusion time ``t_s`` (queued for the core)."""
+        if s.dtheta_b_rad is not None:
+            dt = s.dt_s
+            w = tuple(x / dt for x in s.dtheta_b_rad)
+            self._pending.append((t_s, s.dtheta_b_rad, s.dv_b_mps, dt, w))
+        elif s.dt_s:
+            dt = s.dt_s
+            w, f = s.omega_b_radps, s.f_b_mps2
+            self._pending.append((t_s, (w[0] * dt, w[1] * dt, w[2] * dt),
+                                  (f[0] * dt, f[1] * dt, f[2] * dt), dt, w))
+        else:
+            self._pending.append((t_s, None, None, 0.0, s.omega_b_radps))
+
+    def released(self, t_core_s: float) -> None:
+        """Forget the samples the core has taken (time <= ``t_core_s``)."""
+        p = self._pending
+        while p and p[0][0] <= t_core_s:
+            p.popleft()
+
+    @property
+    def pending(self) -> int:
+        """IMU samples ahead of the core."""
+        return len(self._pending)
+
+    def predict(self, sol, bias=None):
+        """``sol`` (a NavSolution at the core's time) carried to the newest pending IMU
+        sample. ``bias``: optional (gyro_bias_radps, accel_bias_mps2) 3-tuples to compensate."""
+        items = [it for it in self._pending if it[0] > sol.t_s]
+        if not items:
+            return sol
+        bg, ba = bias if bias is not None else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        lat, lon, h = sol.lat_rad, sol.lon_rad, sol.h_m
+        vn, ve, vd = sol.v_n_mps
+        q0, q1, q2, q3 = sol.q_nb
+        r_n, r_e = radii_scalar_m(lat)
+        g = gravity_scalar_mps2(lat, h)
+        sin_l, cos_l = math.sin(lat), math.cos(lat)
+        w_ie_n, w_ie_d = OMEGA_IE_RADPS * cos_l, -OMEGA_IE_RADPS * sin_l
+        w_b = sol.omega_b_radps
+        t_s = sol.t_s
+        for t_s, dth, dv, dt, w in items:
+            if dth is None:
+                continue
+            ax, ay, az = dth[0] - bg[0] * dt, dth[1] - bg[1] * dt, dth[2] - bg[2] * dt
+            ux, uy, uz = dv[0] - ba[0] * dt, dv[1] - ba[1] * dt, dv[2] - ba[2] * dt
+            w_b = (w[0] - bg[0], w[1] - bg[1], w[2] - bg[2])
+            # navigation-frame rate (Earth + transport), applied as a left rotation
+            rn, re = r_n + h, r_e + h
+            w_en_n, w_en_e, w_en_d = ve / re, -vn / rn, -ve * sin_l / (cos_l * re)
+            nx, ny, nz = -(w_ie_n + w_en_n) * dt, -w_en_e * dt, -(w_ie_d + w_en_d) * dt
+            q0, q1, q2, q3 = _qmul(*_qrot(nx, ny, nz), *_qmul(q0, q1, q2, q3, *_qrot(ax, ay, az)))
+            # specific force to NED, gravity, Coriolis and transport
+            fx, fy, fz = _rotate(q0, q1, q2, q3, ux, uy, uz)
+            cx, cy, cz = 2.0 * w_ie_n + w_en_n, w_en_e, 2.0 * w_ie_d + w_en_d
+            cor_n, cor_e, cor_d = cy * vd - cz * ve, cz * vn - cx * vd, cx * ve - cy * vn
+            vn1 = vn + fx - cor_n * dt
+            ve1 = ve + fy - cor_e * dt
+            vd1 = vd + fz + (g - cor_d) * dt
+            lat += 0.5 * (vn + vn1) * dt / rn
+            lon += 0.5 * (ve + ve1) * dt / (re * cos_l)
+            h -= 0.5 * (vd + vd1) * dt
+            vn, ve, vd = vn1, ve1, vd1
+        norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        q = (q0 / norm, q1 / norm, q2 / norm, q3 / norm)
+        euler = tuple(float(x) for x in quat_to_euler(np.array(q)))
+        return replace(sol, t_s=t_s, lat_rad=lat, lon_rad=lon, h_m=h, v_n_mps=(vn, ve, vd),
+                       q_nb=q, euler_rad=euler, omega_b_radps=tuple(w_b))
+
+
+def _qrot(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """Quaternion of the rotation vector (x, y, z), rad."""
+    a = math.sqrt(x * x + y * y + z * z)
+    if a < 1e-9:
+        return 1.0, 0.5 * x, 0.5 * y, 0.5 * z
+    s = math.sin(0.5 * a) / a
+    return math.cos(0.5 * a), x * s, y * s, z * s
+
+
+def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
+    """Hamilton product a * b."""
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+def _rotate(q0, q1, q2, q3, x, y, z):
+    """Vector (x, y, z) rotated by the unit quaternion q (b -> n for q_nb)."""
+    tx = 2.0 * (q2 * z - q3 * y)
+    ty = 2.0 * (q3 * x - q1 * z)
+    tz = 2.0 * (q1 * y - q2 * x)
+    return (x + q0 * tx + q2 * tz - q3 * ty,
+            y + q0 * ty + q3 * tx - q1 * tz,
+            z + q0 * tz + q1 * ty - q2 * tx)
