@@ -44,29 +44,15 @@ class SimulatedFlight:
         dt = 1.0 / self.rate_hz
         n = int(round(self.traj.duration_s * self.rate_hz))
         step = int(CHUNK_S * self.rate_hz)
-        counter = 0
         for k0 in range(0, n, step):
             k1 = min(k0 + step, n)
             t = np.arange(k0, k1 + 1) / self.rate_hz
-            full_t, dth_true, dv_true = self._increments(t)
-            dth, dv = self.imu.corrupt(dth_true, dv_true, dt)
+            dth, dv = self.imu.corrupt(*self.traj.increments_over(t), dt)
             for i in range(k1 - k0):
-                counter += 1
-                t_s = full_t[i + 1]
+                t_s = t[i + 1]
                 yield t_s, ImuSample(t_device_s=t_s, t_rx_s=t_s, source=source,
                                      dtheta_b_rad=tuple(dth[i, 0]), dv_b_mps=tuple(dv[i, 0]),
                                      dt_s=dt)
-
-    def _increments(self, t):
-        """Exact increments over the intervals of the times t (Gauss-Legendre, 5 nodes)."""
-        x, w = np.polynomial.legendre.leggauss(5)
-        dt = np.diff(t)
-        nodes = (t[:-1, None] + 0.5 * dt[:, None] * (1.0 + x)[None, :]).ravel()
-        st = self.traj.state_at(nodes)
-        wq = (0.5 * dt[:, None] * w[None, :])[..., None]
-        k = len(dt)
-        return (t, (st.omega_ib_b_radps.reshape(k, 5, 3) * wq).sum(1),
-                (st.f_b_mps2.reshape(k, 5, 3) * wq).sum(1))
 
     def _gnss(self, source: str):
         rate = self.scenario.gnss.rate_hz

@@ -252,21 +252,28 @@ class Trajectory:
         f_n = a_n + cross(2.0 * w_ie + w_en, v_n) - earth.gravity_n(lat, h)
         return TruthState(t, lat, lon, h, v_n, a_n, euler, C_nb, omega_ib_b, matvec(C_bn, f_n))
 
+    def increments_over(self, t_s):
+        """Exact increments over the intervals between consecutive times ``t_s`` (K+1,):
+        (dtheta_b_rad (K, 3), dv_b_mps (K, 3)), 5-point Gauss-Legendre per interval."""
+        t = np.asarray(t_s, dtype=float)
+        x, w = np.polynomial.legendre.leggauss(5)
+        dt = np.diff(t)
+        k = len(dt)
+        nodes = (t[:-1, None] + 0.5 * dt[:, None] * (1.0 + x)[None, :]).ravel()
+        st = self.state_at(nodes)
+        wq = (0.5 * dt[:, None] * w[None, :])[..., None]
+        return ((st.omega_ib_b_radps.reshape(k, 5, 3) * wq).sum(axis=1),
+                (st.f_b_mps2.reshape(k, 5, 3) * wq).sum(axis=1))
+
     def imu_increments(self, rate_hz: float, t_end_s: float | None = None, chunk: int = 20000):
         """Exact increments over [t_k-1, t_k] for t_k = k / rate_hz: returns
         (t_s (K+1,), dtheta_b_rad (K, 3), dv_b_mps (K, 3))."""
         t_end = self.duration_s if t_end_s is None else t_end_s
         n = int(round(t_end * rate_hz))
         t = np.arange(n + 1) / rate_hz
-        dt = 1.0 / rate_hz
-        x, w = np.polynomial.legendre.leggauss(5)
         dtheta = np.empty((n, 3))
         dv = np.empty((n, 3))
         for k0 in range(0, n, chunk):
             k1 = min(k0 + chunk, n)
-            nodes = (t[k0:k1, None] + 0.5 * dt * (1.0 + x)[None, :]).ravel()
-            st = self.state_at(nodes)
-            wq = (0.5 * dt * w)[None, :, None]
-            dtheta[k0:k1] = (st.omega_ib_b_radps.reshape(k1 - k0, 5, 3) * wq).sum(axis=1)
-            dv[k0:k1] = (st.f_b_mps2.reshape(k1 - k0, 5, 3) * wq).sum(axis=1)
+            dtheta[k0:k1], dv[k0:k1] = self.increments_over(t[k0:k1 + 1])
         return t, dtheta, dv
