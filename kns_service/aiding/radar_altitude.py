@@ -22,6 +22,8 @@ class RadarAltitudeConfig:
     sigma3_per_h: float = param(0.03, min=0.0, doc="3 sigma per metre of height")
     min_height_m: float = param(0.5, min=0.0, unit="m", doc="working range of the altimeter")
     max_height_m: float = param(3000.0, min=1.0, unit="m")
+    min_interval_s: float = param(0.5, min=0.0, max=60.0, unit="s",
+                                  doc="fuse at most one height per interval")
 
     def sigma_m(self, height_m):
         """1-sigma error (m) at the height above ground (m)."""

@@ -21,6 +21,7 @@ class RvsControl:
         self.terrain = terrain
         self.fused = np.zeros(batch, int)
         self.out_of_range = np.zeros(batch, int)
+        self._last_altitude_s = -np.inf
 
     def _use(self, valid, gnss_active):
         use = np.asarray(valid, bool).copy()
@@ -35,8 +36,10 @@ class RvsControl:
         """One radar height (B,) at t_s; returns the realizations whose height was fused."""
         cfg, L = self.cfg, filt.layout
         use = self._use(valid, gnss_active)
-        if not (cfg.rvs_use_altitude and "dr" in L and use.any()):
+        due = t_s - self._last_altitude_s >= cfg.radar_altitude.min_interval_s - 1e-9
+        if not (cfg.rvs_use_altitude and "dr" in L and due and use.any()):
             return np.zeros_like(use)
+        self._last_altitude_s = t_s
         z, H, R, in_range = radar_altitude_measurement(filt, L, t_s, height_m, self.terrain,
                                                        cfg.radar_altitude)
         self.out_of_range += use & ~in_range

@@ -22,6 +22,7 @@ from .kalman import chi2_gate, discretize, guard_covariance, predict_blocks, upd
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
 
+HISTORY_ATTITUDE_CORRECTION_RAD = 1e-3
 PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
 FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
 PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
@@ -241,28 +242,28 @@ class NavFilter:
         return p[:, 0], p[:, 1], p[:, 2]
 
     def _interpolate(self, t_s):
+        """(v, a, f, p, q) at t_s (B,) from the ring buffers, gathering only the two
+        bracketing entries of each realization."""
         n = len(self._hist_t)
         order = (np.arange(n) + self._hist_i) % n            # oldest first
-        ht = self._hist_t[order]
-        valid = np.isfinite(ht)
+        ring = order[np.isfinite(self._hist_t[order])]        # ring indices in time order
         s = self.ins.state
-        if valid.sum() < 2:                                  # just reset: the present only
+        if len(ring) < 2:                                     # just reset: the present only
             zero = np.zeros((self.B, 3))
             return (s.v_n_mps, zero, zero, np.stack([s.lat_rad, s.lon_rad, s.h_m], axis=-1),
                     s.q_nb)
-        ht = ht[valid]
-        hv, hf, hp, hq = (h[order][valid] for h in (self._hist_v, self._hist_f, self._hist_p,
-                                                    self._hist_q))
+        ht = self._hist_t[ring]
         t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
         j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
         w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
-        b = np.arange(self.B)
-        v = hv[j, b] * (1 - w) + hv[j + 1, b] * w
-        a = (hv[j + 1, b] - hv[j, b]) / (ht[j + 1] - ht[j])[:, None]
-        f = hf[j, b] * (1 - w) + hf[j + 1, b] * w
-        p = hp[j, b] * (1 - w) + hp[j + 1, b] * w
-        q = quat_normalize(hq[j, b] * (1 - w) + hq[j + 1, b] * w)
-        return v, a, f, p, q
+        i0, i1, b = ring[j], ring[j + 1], np.arange(self.B)
+
+        def lerp(h):
+            return h[i0, b] * (1 - w) + h[i1, b] * w
+
+        a = (self._hist_v[i1, b] - self._hist_v[i0, b]) / (ht[j + 1] - ht[j])[:, None]
+        return (lerp(self._hist_v), a, lerp(self._hist_f), lerp(self._hist_p),
+                quat_normalize(lerp(self._hist_q)))
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True,
@@ -306,9 +307,13 @@ class NavFilter:
         self._hist_v -= dv[None]                       # keep the latency history consistent
         if "psi" in L:
             # C_true = exp([psi x]) C_est
-            dq = rotvec_to_quat(x[:, L["psi"]])
+            psi = x[:, L["psi"]]
+            dq = rotvec_to_quat(psi)
             s.q_nb = quat_normalize(quat_mul(dq, s.q_nb))
-            self._hist_q = quat_mul(dq[None], self._hist_q)
+            if np.abs(psi).max() > HISTORY_ATTITUDE_CORRECTION_RAD:
+                # a large correction (alignment): the attitude history follows; small ones
+                # change the RVS velocity prediction by less than V * 1e-3 for one latency
+                self._hist_q = quat_mul(dq[None], self._hist_q)
         e = self.est
         if "bg" in L:
             e.gyro_bias_radps = e.gyro_bias_radps + x[:, L["bg"]]

@@ -2,6 +2,8 @@
 gating, and the guards that keep P symmetric positive definite. Leading axis = batch."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.stats import chi2
 
@@ -54,6 +56,7 @@ def symmetrize(P):
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
+@functools.lru_cache(maxsize=64)
 def chi2_gate(dof: int, probability: float) -> float:
     """Chi-square threshold of the innovation test (e.g. probability 0.9999)."""
     return float(chi2.ppf(probability, dof))
@@ -67,10 +70,9 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     ``gate``, are left untouched. States listed in ``frozen`` (indices) get no correction
     (their gain rows are zeroed: a consider / Schmidt update, still exact in Joseph form).
     Returns (x, P, nis (B,), accepted (B,) bool).
-    Joseph form (I - KH) P (I - KH)^T + K R K^T keeps P positive semi-definite
-    under rounding and with a sub-optimal gain."""
+    The Joseph form (I - KH) P (I - KH)^T + K R K^T holds for a sub-optimal gain (frozen
+    states, gated realizations) and keeps P symmetric; it is evaluated expanded."""
     B, m = innov.shape
-    n = P.shape[-1]
     Ht = np.swapaxes(H, -1, -2)
     PHt = P @ Ht
     S = H @ PHt + R
@@ -87,8 +89,10 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     K = PHt @ Sinv
     if frozen is not None and len(frozen):
         K[:, frozen, :] = 0.0
-    I_KH = np.eye(n) - K @ H
-    P_new = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+    # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded: with PH^T and S = HPH^T + R
+    # it is P - K (PH^T)^T - (PH^T) K^T + K S K^T, valid for any gain and O(n^2 m).
+    KPH = K @ np.swapaxes(PHt, -1, -2)
+    P_new = P - KPH - np.swapaxes(KPH, -1, -2) + (K @ S) @ np.swapaxes(K, -1, -2)
     x_new = x + np.einsum("bij,bj->bi", K, innov)
     acc = accepted[:, None]
     x = np.where(acc, x_new, x)
@@ -97,9 +101,8 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
 
 
 def guard_covariance(P, rel_floor=1e-9):
-    """P symmetrized; realizations with a non-positive or non-finite diagonal get their
-    eigenvalues lifted to ``rel_floor`` times the largest one."""
-    P = symmetrize(P)
+    """Realizations of a symmetric P with a non-positive or non-finite diagonal get their
+    eigenvalues lifted to ``rel_floor`` times the largest one (in place)."""
     d = np.diagonal(P, axis1=-2, axis2=-1)
     bad = (d <= 0).any(axis=-1) | ~np.isfinite(d).all(axis=-1)
     if bad.any():

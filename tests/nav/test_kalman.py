@@ -78,3 +78,21 @@ def test_block_predict_equals_dense_predict(rng):
     xd, Pd = predict(x, P, Phi, np.diag(q * 0.1))
     xb, Pb = predict_blocks(x, P.copy(), Phi_i, Phi_r, q, 0.1)
     assert np.allclose(xd, xb) and np.allclose(Pd, Pb)
+
+
+def test_frozen_states_get_no_correction_and_joseph_holds(rng):
+    B, n, m = 4, 6, 2
+    P = np.stack([_random_spd(rng, n) for _ in range(B)])
+    H = rng.normal(size=(B, m, n))
+    R = np.eye(m) * 0.5
+    innov = rng.normal(size=(B, m))
+    x2, P2, _, acc = update(np.zeros((B, n)), P, innov, H, R, frozen=[1, 2])
+    assert acc.all() and np.all(x2[:, [1, 2]] == 0)
+    # the expanded form equals the textbook Joseph form for this sub-optimal gain
+    S = H @ P @ np.swapaxes(H, -1, -2) + R
+    K = P @ np.swapaxes(H, -1, -2) @ np.linalg.inv(S)
+    K[:, [1, 2], :] = 0.0
+    I_KH = np.eye(n) - K @ H
+    joseph = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+    assert np.allclose(P2, joseph, atol=1e-10)
+    assert np.allclose(P2[:, [1, 2]][:, :, [1, 2]], P[:, [1, 2]][:, :, [1, 2]])

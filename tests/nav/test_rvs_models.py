@@ -51,13 +51,16 @@ def test_doppler_attitude_H_matches_finite_differences(paper_gnss_trajectory):
     L, t_s = f0.layout, f0.t_s
     y0 = np.array([60.0]), np.array([1.0])
     z0, H, _, _ = doppler_measurement(f0, L, t_s, *y0, DopplerConfig())
+    eps = 3e-3                                # above the history-correction threshold
     for i in range(3):
-        f = _filter(paper_gnss_trajectory)
-        f.x[:, L["psi"].start + i] = -1e-4
-        f.feedback()                      # rotates the solution and its history
-        z, _, _, _ = doppler_measurement(f, L, t_s, *y0, DopplerConfig())
-        fd = (z - z0)[0] / 1e-4
-        static = H[0, :, L["psi"].start + i] + 0.0
+        z = []
+        for sign in (1.0, -1.0):
+            f = _filter(paper_gnss_trajectory)
+            f.x[:, L["psi"].start + i] = -sign * eps
+            f.feedback()                      # rotates the solution and its history
+            z.append(doppler_measurement(f, L, t_s, *y0, DopplerConfig())[0])
+        fd = (z[0] - z[1])[0] / (2 * eps)     # central: second-order terms cancel
+        static = H[0, :, L["psi"].start + i]
         # the latency term -tau M [f x] describes error growth, not a static sensitivity
         assert np.allclose(fd, static - _latency_term(f0, t_s)[:, i], atol=0.05), (i, fd)
 
