@@ -97,12 +97,19 @@ def rvs_table(res, scn, fcfg, runs, seed, wall_s):
     """table.json content for a SINS+RVS run (Table 2 rows)."""
     tl = scn.timeline
     t = res.t_s
-    t_lost = tl.gnss_lost_s if tl.gnss_lost_s is not None else t[0]
-    win = t >= t_lost
+    # the RVS-only windows: after GNSS is lost for good, or the scripted outages
+    if tl.gnss_lost_s is not None:
+        windows = [(tl.gnss_lost_s, t[-1])]
+    else:
+        windows = [(o.start_s, o.start_s + o.duration_s) for o in tl.gnss_outage]
+    win = np.zeros(len(t), bool)
+    for a, b in windows:
+        win |= (t >= a) & (t < b)
     vel_max = signed_max(ned_to_paper(res.vel_err_ned_mps[win]), axis=0)
-    pos_final = ned_to_paper(res.pos_err_ned_m[-1])
+    i_end = np.nonzero(win)[0][-1]                     # last record under RVS only
+    pos_final = ned_to_paper(res.pos_err_ned_m[i_end])
     traj = scn.trajectory.build()
-    tt = np.arange(t_lost, t[-1], 0.5)
+    tt = np.concatenate([np.arange(a, b, 0.5) for a, b in windows])
     dist_m = float(np.sum(np.linalg.norm(traj.state_at(tt).v_n_mps[:, :2], axis=-1)) * 0.5)
     g_err = (res.gamma_est_rad - res.gamma_true_rad[None]) / ARCMIN     # (R, B, 3) arcmin
     tau_err = res.tau_rvs_s - scn.rvs.vel_latency_s
@@ -124,7 +131,8 @@ def rvs_table(res, scn, fcfg, runs, seed, wall_s):
     return {
         "scenario": scn.name, "config": fcfg.mode, "runs": runs, "seed": seed,
         "wall_s": round(wall_s, 2), "axes": AXES,
-        "max_window": f"velocity max from GNSS loss ({t_lost:.0f} s) to the end ({t[-1]:.0f} s)",
+        "max_window": "velocity max and final position over the RVS-only windows "
+                      + ", ".join(f"{a:.0f}-{b:.0f} s" for a, b in windows),
         "rvs_distance_m": dist_m,
         "pos_final_h_sko_pct_of_distance": {
             ax: 100.0 * rows["pos_final_m"][ax]["std"] / dist_m for ax in ("x", "z")},
@@ -259,7 +267,7 @@ def write_rvs_plots(res, scn, out_dir: Path, tag: str) -> list[Path]:
         for i in range(min(4, est.shape[1])):
             a.plot(t, est[:, i], color=f"C{i}", lw=0.8)
             a.axhline(tru[i], color=f"C{i}", ls=":", lw=0.8)
-        a.set_title(f"misalignment gamma {name}: estimate vs truth (dotted), arcmin")
+        a.set_title(f"gamma {name}: estimates, truth dotted, arcmin", fontsize=9)
         a = axs[2, c]
         err = est - tru[None]
         m, sd = np.nanmean(err, axis=1), np.nanstd(err, axis=1)
