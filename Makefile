@@ -3,6 +3,8 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# small matrices everywhere: BLAS threads only contend (see kns_service/cli.py)
+export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: demo test bench clean venv
 

@@ -4,7 +4,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+# The filter multiplies many small matrices: BLAS threads only contend with each other
+# and with the worker processes (5x slower under load). Set before numpy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from .commands import MODULES
 from .configschema import ConfigError

@@ -94,11 +94,15 @@ class ReplayOptions:
     """How a log is replayed.
 
     ``imu_source``/``gnss_source``: sample sources to use (default: the one with most
-    samples; the daemon also fuses exactly one IMU). ``heading``: ``autopilot`` = the
-    initial heading is the autopilot's yaw over the first ``static_s`` of the log (it
-    stands in for a magnetometer, which KNS does not read), ``config`` = as configured,
-    ``gnss``/``gyrocompass`` = that alignment heading source. ``settle_s``: time after GNSS
-    acquisition and after each outage excluded from the settled statistics."""
+    samples, calibrated IMU messages first; the daemon also fuses exactly one IMU).
+    ``heading``: ``autopilot`` = the initial heading is the autopilot's yaw at the expected
+    alignment time (it stands in for a magnetometer, which KNS does not read), ``config`` =
+    as configured, ``gnss``/``gyrocompass`` = that alignment heading source.
+    ``settle_s``: time after GNSS acquisition and after each outage excluded from the settled statistics.
+    ``gnss_delay_s``: a GNSS fix is valid this long before its log time (both position and
+    velocity; the filter's own latency state handles the velocity's extra delay).
+    ``window_s``: replay only the samples from ``window_s[0]`` to ``window_s[1]`` s after
+    the log start (None: the whole log)."""
 
     imu_source: str | None = None
     gnss_source: str | None = None
@@ -106,6 +110,7 @@ class ReplayOptions:
     heading: str = "autopilot"
     settle_s: float = 10.0
     gnss_delay_s: float = 0.0
+    window_s: tuple[float, float] | None = None
 
 
 def measured_rate_hz(times_s: np.ndarray) -> float:
@@ -121,12 +126,25 @@ def _circular_mean_rad(a: np.ndarray) -> float:
     return float(np.arctan2(np.mean(np.sin(a)), np.mean(np.cos(a))))
 
 
+def _alignment_time_estimate(log: LogData, static_s: float, options: ReplayOptions) -> float:
+    """When FusionCore will align, on the log's timeline: ``static_s`` after the start of
+    the replayed part, or at the first valid GNSS fix if that comes later (the core needs
+    an initial position)."""
+    t0 = log.span_s()[0]
+    start = t0 + (options.window_s[0] if options.window_s else 0.0)
+    gnss = [log.time_s(s) for s in log.samples if isinstance(s, GnssFix) and s.valid
+            and log.time_s(s) >= start and (options.gnss_source in (None, s.source))]
+    return max(start + static_s, gnss[0] if gnss else -np.inf)
+
+
 def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
                    options: ReplayOptions) -> tuple[FusionConfig, dict]:
     """The FusionConfig the log is replayed with: ``imu_rate_hz`` set to the log's rate
-    (within the schema's 10..2000 Hz) and the heading source per ``options.heading``;
-    with a note of what was set."""
-    rate = float(np.clip(imu_rate_hz, 10.0, 2000.0))
+    (within the schema's 10..2000 Hz) and the heading source per ``options.heading`` (for
+    ``autopilot``: the circular mean of the autopilot's yaw over the ``alignment.static_s``
+    before the expected alignment time); with a note of what was set."""
+    rate = (float(np.clip(imu_rate_hz, 10.0, 2000.0)) if np.isfinite(imu_rate_hz)
+            else cfg.imu_rate_hz)
     note = {"imu_rate_hz": rate, "heading": options.heading}
     align = cfg.alignment
     if options.heading == "autopilot":
@@ -134,12 +152,14 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
         if att is None or len(att) == 0:
             note["heading"] = "config (the log has no autopilot attitude)"
         else:
-            t0 = log.span_s()[0]
-            sel = att.t_s <= t0 + max(align.static_s, 1.0)
-            yaw = att["yaw_rad"][sel] if sel.any() else att["yaw_rad"][:1]
+            t_ref = _alignment_time_estimate(log, align.static_s, options)
+            sel = (att.t_s >= t_ref - align.static_s) & (att.t_s <= t_ref)
+            near = min(int(np.searchsorted(att.t_s, t_ref)), len(att) - 1)
+            yaw = att["yaw_rad"][sel] if sel.any() else att["yaw_rad"][near:near + 1]
             heading_deg = math.degrees(_circular_mean_rad(yaw))
             align = replace(align, heading_source="config", heading_deg=heading_deg)
             note["heading_deg"] = heading_deg
+            note["heading_from_s"] = t_ref - log.span_s()[0]
     elif options.heading in ("gnss", "gyrocompass"):
         align = replace(align, heading_source=options.heading)
     elif options.heading != "config":
@@ -267,15 +287,29 @@ class ReplayResult:
     fusion_counters: dict
     transitions: list
     comparisons: dict
+    dr_baselines: list = field(default_factory=list)
+    window_s: tuple[float, float] | None = None
     summary: dict = field(default_factory=dict)
 
 
+_IMU_PREFERENCE = ("HIGHRES_IMU", "SCALED_IMU", "RAW_IMU")   # calibrated before raw
+
+
+def _imu_rank(source: str) -> int:
+    name = source.rsplit("/", 1)[-1]
+    return next((k for k, p in enumerate(_IMU_PREFERENCE) if name.startswith(p)), 1)
+
+
 def _pick(counts: dict[str, int], wanted: str | None, kind: str) -> str | None:
+    """The source to fuse: ``wanted``, else the one with most samples (for IMUs, MAVLink's
+    calibrated messages before RAW_IMU, whose gyros carry the uncalibrated offsets)."""
     if wanted is not None:
         if wanted not in counts:
             raise ValueError(f"{kind} source {wanted!r} not in the log; it has: "
                              + (", ".join(counts) or "none"))
         return wanted
+    if kind == "IMU":
+        return min(counts, key=lambda src: (_imu_rank(src), -counts[src]), default=None)
     return next(iter(counts), None)
 
 
@@ -294,6 +328,13 @@ def input_stream(log: LogData, imu_src: str, gnss_src: str | None, gnss_delay_s:
     return items
 
 
+def _filter_counters(core: FusionCore) -> dict:
+    """The filter's update and gate-rejection counts (``filter_<name>``), when aligned."""
+    if core.filter is None:
+        return {}
+    return {f"filter_{k}": int(np.asarray(v).sum()) for k, v in core.filter.counters.items()}
+
+
 def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayOptions()
                ) -> ReplayResult:
     """Run ``log`` through a :class:`FusionCore` built from ``cfg`` (adapted to the log by
@@ -310,8 +351,11 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     outages = [OutageResult(o) for o in options.outages]
     dr: list[_DeadReckoning | None] = [None] * len(outages)
     trace = Trace()
+    lo, hi = options.window_s or (-np.inf, np.inf)
     for t, s in input_stream(log, imu_src, gnss_src, options.gnss_delay_s):
         rel = t - t0
+        if not lo <= rel <= hi:
+            continue
         active = [k for k, o in enumerate(options.outages) if o.start_s <= rel < o.end_s]
         if isinstance(s, GnssFix) and active:
             continue                                  # withheld from KNS
@@ -331,9 +375,10 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     trace = trace.freeze()
     comparisons = compare(trace, log, t0, options, outages, dr)
     result = ReplayResult(log, cfg, note, imu_src, gnss_src, t0, trace, outages,
-                          {k: int(v) for k, v in core.counters.items()},
+                          {k: int(v) for k, v in core.counters.items()}
+                          | _filter_counters(core),
                           [(t.t_s - t0, t.old, t.new, t.reason) for t in core.modes.transitions],
-                          comparisons)
+                          comparisons, dr, options.window_s)
     result.summary = summarize(result, imu_t)
     return result
 
@@ -434,7 +479,11 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         k_e = _interp(ta, tt, e_k)
         d_e = k_e - e_ap
         d_e[:, 2] = wrap_pi(d_e[:, 2])
-        d = {"t_s": ta, "d_euler_rad": d_e, "settled": settled(ta)}
+        # tilt: angle between the two estimates of the down direction in the body frame
+        # (the bottom rows of C_nb; independent of heading, defined at any attitude)
+        z_k, z_ap = euler_to_dcm(k_e)[..., 2, :], euler_to_dcm(e_ap)[..., 2, :]
+        tilt = np.arccos(np.clip(np.sum(z_k * z_ap, axis=-1), -1.0, 1.0))
+        d = {"t_s": ta, "d_euler_rad": d_e, "tilt_rad": tilt, "settled": settled(ta)}
         vel = log.reference.get("autopilot_velocity")
         if vel is not None and len(vel):
             v_ap = np.stack([_interp(ta, vel.t_s - t0, vel[c])
@@ -472,13 +521,15 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
         "duration_s": t_last - t_first, "t0_log_s": r.t0_log_s,
         "imu_source": r.imu_source, "imu_rate_hz": measured_rate_hz(imu_t),
         "gnss_source": r.gnss_source, "gnss_rate_hz": measured_rate_hz(np.array(gnss_t)),
-        "config": r.config_note, "reached_end": bool(len(r.trace.t_s)) and
-        bool(r.trace.t_s[-1] >= imu_t[-1] - t_first - 1e-6),
+        "config": r.config_note, "window_s": r.window_s,
+        "reached_end": bool(len(r.trace.t_s)) and bool(r.trace.t_s[-1] >= min(
+            imu_t[-1] - t_first, r.window_s[1] if r.window_s else np.inf) - 1.0),
         "aligned_at_s": next((t for t, old, new, _ in r.transitions if old == "align"), None),
         "mode_transitions": [{"t_s": t, "from": o, "to": n, "reason": why}
                              for t, o, n, why in r.transitions],
         "fusion_counters": r.fusion_counters, "log_counters": log.counters.as_dict(),
-        "references": {k: {"source": v.source, "records": len(v)} for k, v in log.reference.items()},
+        "references": {k: {"source": v.source, "records": len(v)}
+                       for k, v in log.reference.items()},
     }
     if "gps" in c:
         g = c["gps"]
@@ -496,7 +547,8 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
         m = a["settled"]
         d = np.degrees(a["d_euler_rad"][m])
         ap = {"epochs_settled": int(m.sum()), "roll_deg": _stats(d[:, 0]),
-              "pitch_deg": _stats(d[:, 1]), "yaw_deg": _stats(d[:, 2])}
+              "pitch_deg": _stats(d[:, 1]), "tilt_deg": _stats(np.degrees(a["tilt_rad"][m])),
+              "yaw_deg": _stats(d[:, 2])}
         if "d_v_ned_mps" in a:
             dv = a["d_v_ned_mps"][m]
             ap["velocity_h_mps"] = _stats(np.hypot(dv[:, 0], dv[:, 1]))
@@ -539,7 +591,8 @@ def write_solution_csv(r: ReplayResult, path: Path, rate_hz: float = 10.0) -> Pa
     return path
 
 
-def _write_columns(path: Path, header: list[str], columns: list[np.ndarray], fmt: str = "%.4f") -> Path:
+def _write_columns(path: Path, header: list[str], columns: list[np.ndarray],
+                   fmt: str = "%.4f") -> Path:
     data = np.column_stack([np.asarray(c, float) for c in columns]) if columns else np.zeros((0, 0))
     np.savetxt(path, data, delimiter=",", header=",".join(header), comments="", fmt=fmt)
     return path
@@ -604,10 +657,159 @@ def write_outputs(r: ReplayResult, out: Path, plots: bool = True) -> list[Path]:
     paths = [write_solution_csv(r, out / "kns_solution.csv")]
     paths += write_comparison_csvs(r, out)
     if plots:
-        from .logreplay_plots import write_plots
         paths += write_plots(r, out)
     summary = dict(r.summary, files=[p.name for p in paths] + ["summary.json"])
     p = out / "summary.json"
     p.write_text(json.dumps(_clean(json.loads(json.dumps(summary, default=_json_default))),
                             indent=2) + "\n")
     return paths + [p]
+
+
+# --- plots ----------------------------------------------------------------------------------
+PLOT_DPI = 80
+
+
+def _figure(rows: int, height_in: float = 2.2):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9.0, 0.6 + height_in * rows))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
+    return fig, axes
+
+
+def _shade_outages(ax, outages: list[OutageResult]) -> None:
+    for o in outages:
+        ax.axvspan(o.outage.start_s, o.outage.end_s, color="0.85", lw=0, zorder=0)
+
+
+def _robust_limit(x, floor: float) -> float:
+    x = np.abs(np.asarray(x, float))
+    x = x[np.isfinite(x)]
+    return max(floor, 1.3 * float(np.percentile(x, 99.5))) if len(x) else floor
+
+
+def write_plots(r: ReplayResult, out: Path) -> list[Path]:
+    """PNG plots: ``track.png`` (north/east, m, of KNS, GPS, the autopilot and the outage
+    baselines), ``position_vs_gps.png`` (KNS minus GPS, NED m, with the KNS 2-sigma band),
+    ``velocity_vs_gps.png`` (NED m/s), ``attitude_vs_autopilot.png`` (roll, pitch, yaw,
+    deg) and ``outages.png`` (horizontal error to GPS during each outage, KNS and the
+    dead-reckoning baseline, m). Grey bands mark the GNSS outages."""
+    paths = []
+    c, tr, log = r.comparisons, r.trace, r.log
+    title = f"{log.path.name}: KNS ({r.config_note.get('imu_rate_hz', 0):.0f} Hz {r.imu_source})"
+    g = log.reference.get("gps")
+    if g is not None and len(g) and len(tr.t_s):
+        lat0, lon0, h0 = g["lat_rad"][0], g["lon_rad"][0], g["h_m"][0]
+
+        def ne(lat, lon):
+            d = earth.position_error_ned_m(np.asarray(lat), np.asarray(lon), np.full(len(lat), h0),
+                                           lat0, lon0, h0)
+            return d[:, 0], d[:, 1]
+
+        fig, (ax,) = _figure(1, 5.0)
+        n, e = ne(g["lat_rad"], g["lon_rad"])
+        ax.plot(e, n, ".", ms=2, color="0.5", label="GPS")
+        pos = log.reference.get("autopilot_position")
+        if pos is not None and len(pos):
+            pn, pe = ne(pos["lat_rad"], pos["lon_rad"])
+            ax.plot(pe, pn, "-", lw=0.8, color="tab:blue", label=f"autopilot ({pos.source})")
+        kn, ke = ne(tr.lat_rad, tr.lon_rad)
+        jump = np.concatenate([[False], np.diff(tr.reset_counter) != 0])   # no line over resets
+        kn_aided = np.where(tr.gnss_withheld | jump, np.nan, kn)
+        ax.plot(ke, kn_aided, "-", lw=0.9, color="tab:red", label="KNS")
+        for k, (o, base) in enumerate(zip(r.outages, r.dr_baselines)):
+            if base is None or len(base.t_s) < 2:
+                continue
+            m = (tr.t_s >= o.outage.start_s) & (tr.t_s < o.outage.end_s)
+            ax.plot(ke[m], kn[m], "-", lw=1.6, color="tab:orange",
+                    label="KNS, GNSS withheld" if k == 0 else None)
+            bn, be = ne(np.array(base.lat_rad), np.array(base.lon_rad))
+            ax.plot(be, bn, "--", lw=1.0, color="k", label="dead reckoning" if k == 0 else None)
+        span = max(np.ptp(n), np.ptp(e), 10.0)
+        cn, ce = 0.5 * (n.max() + n.min()), 0.5 * (e.max() + e.min())
+        ax.set_xlim(ce - 0.65 * span, ce + 0.65 * span)
+        ax.set_ylim(cn - 0.65 * span, cn + 0.65 * span)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("east of the first fix, m")
+        ax.set_ylabel("north, m")
+        ax.set_title(title)
+        ax.legend(loc="best", fontsize=8)
+        ax.grid(alpha=0.3)
+        paths.append(out / "track.png")
+        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+    if "gps" in c:
+        d = c["gps"]
+        m = d["settled"]
+        fig, axes = _figure(3)
+        for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
+            _shade_outages(ax, r.outages)
+            sg = 2.0 * d["sigma_ned_m"][:, k]
+            ax.fill_between(d["t_s"], -sg, sg, color="tab:red", alpha=0.15, lw=0,
+                            label="KNS 2 sigma")
+            ax.plot(d["t_s"], d["d_ned_m"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
+            lim = _robust_limit(d["d_ned_m"][m, k], 1.0)
+            ax.set_ylim(-lim, lim)
+            ax.set_ylabel(f"{name}, m")
+            ax.grid(alpha=0.3)
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[0].set_title(f"{title}: position minus GPS (grey: GNSS withheld)")
+        axes[-1].set_xlabel("time from log start, s")
+        paths.append(out / "position_vs_gps.png")
+        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+        fig, axes = _figure(3)
+        a = c.get("autopilot", {})
+        for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
+            _shade_outages(ax, r.outages)
+            ax.plot(d["t_s"], d["d_v_ned_mps"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
+            if "d_v_ned_mps" in a:
+                ax.plot(a["t_s"], a["d_v_ned_mps"][:, k], lw=0.8, color="tab:blue",
+                        label="KNS - autopilot", alpha=0.8)
+            lim = _robust_limit(d["d_v_ned_mps"][m, k], 0.3)
+            ax.set_ylim(-lim, lim)
+            ax.set_ylabel(f"v {name}, m/s")
+            ax.grid(alpha=0.3)
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[0].set_title(f"{title}: velocity differences")
+        axes[-1].set_xlabel("time from log start, s")
+        paths.append(out / "velocity_vs_gps.png")
+        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+    if "autopilot" in c:
+        a = c["autopilot"]
+        m = a["settled"]
+        fig, axes = _figure(3)
+        d = np.degrees(a["d_euler_rad"])
+        for k, (ax, name) in enumerate(zip(axes, ("roll", "pitch", "yaw"))):
+            _shade_outages(ax, r.outages)
+            ax.plot(a["t_s"], d[:, k], lw=0.8, color="tab:purple")
+            ax.axhline(0.0, color="k", lw=0.5)
+            lim = _robust_limit(d[m, k], 2.0)
+            ax.set_ylim(-lim, lim)
+            ax.set_ylabel(f"{name}, deg")
+            ax.grid(alpha=0.3)
+        src = log.reference["autopilot_attitude"].source
+        axes[0].set_title(f"{title}: attitude minus the autopilot's ({src})")
+        axes[-1].set_xlabel("time from log start, s")
+        paths.append(out / "attitude_vs_autopilot.png")
+        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+    curves = [o for o in r.outages if len(o.curve)]
+    if curves:
+        fig, (ax,) = _figure(1, 4.0)
+        for k, o in enumerate(curves):
+            t = o.curve[:, 0] - o.outage.start_s
+            color = f"C{k % 10}"
+            ax.plot(t, o.curve[:, 1], "-", color=color, lw=1.2,
+                    label=f"{o.outage.start_s:g} s: KNS {o.kns_drift_h_m:.0f} m")
+            ax.plot(t, o.curve[:, 2], "--", color=color, lw=1.0,
+                    label=f"{o.outage.start_s:g} s: dead reckoning {o.dr_drift_h_m:.0f} m")
+        ax.set_yscale("log")
+        ax.set_ylim(bottom=0.1)
+        ax.set_xlabel("time since GNSS was withheld, s")
+        ax.set_ylabel("horizontal distance to GPS, m")
+        ax.set_title(f"{title}: GNSS outages (solid KNS, dashed dead reckoning)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7, ncol=2)
+        paths.append(out / "outages.png")
+        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+    return paths

@@ -27,7 +27,9 @@ constant offset.
 
 The flight begins with a stationary ground hold (the scenario's alignment window, when
 its trajectory starts at rest) so that the daemon can level its INS; the scenario's
-timeline (GNSS on, lost, outages) is shifted by it. Pure: nothing happens at import; the
+timeline (GNSS on, lost, outages) is shifted by it, and by default the receiver has a fix
+during the hold (the vehicle at its launch point: the daemon's initial position), then
+none from the start of motion until the scenario's GNSS-on. Pure: nothing happens at import; the
 clock, the sleep function and the random seed are injected.
 """
 from __future__ import annotations
@@ -38,6 +40,7 @@ import itertools
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
@@ -51,7 +54,7 @@ from drivers.codecs.ubx import encode_nav_pvt
 from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 from drivers.transports import Transport, transport_for_url
 
-from .scenario import Scenario
+from .scenario import Outage, Scenario
 from .scoring import Scorer, write_json, write_plot
 from .stream import SimulatedFlight
 from .trajectory import Segment
@@ -77,9 +80,12 @@ def gps_seconds_from_utc(utc_iso: str) -> float:
     return datetime.fromisoformat(utc_iso).timestamp() - GPS_EPOCH_UNIX_S + GPS_MINUS_UTC_S
 
 
-def ground_hold(scn: Scenario, hold_s: float) -> Scenario:
+def ground_hold(scn: Scenario, hold_s: float, *, gnss_on_ground: bool = False) -> Scenario:
     """``scn`` with a stationary hold of ``hold_s`` s before its flight plan; every time of
-    its timeline (GNSS on/lost, outages, faults, RVS outages) shifted by ``hold_s``."""
+    its timeline (GNSS on/lost, outages, faults, RVS outages) shifted by ``hold_s``. With
+    ``gnss_on_ground`` the receiver also has a fix during the hold (the vehicle at its
+    launch point): GNSS is then on from 0 with an outage from the start of motion to the
+    scenario's GNSS-on."""
     if hold_s <= 0.0:
         return scn
     tl = scn.timeline
@@ -89,9 +95,14 @@ def ground_hold(scn: Scenario, hold_s: float) -> Scenario:
 
     traj = replace(scn.trajectory, segment=(Segment("hold", duration_s=hold_s),) + scn.trajectory.segment,
                    duration_s=scn.trajectory.duration_s + hold_s)
-    timeline = replace(tl, gnss_on_s=tl.gnss_on_s + hold_s, gnss_lost_s=shift(tl.gnss_lost_s),
-                       rvs_on_s=shift(tl.rvs_on_s),
-                       gnss_outage=tuple(replace(o, start_s=o.start_s + hold_s) for o in tl.gnss_outage),
+    outages = tuple(replace(o, start_s=o.start_s + hold_s) for o in tl.gnss_outage)
+    gnss_on_s = tl.gnss_on_s + hold_s
+    if gnss_on_ground:
+        if tl.gnss_on_s > 0.0:
+            outages = (Outage(start_s=hold_s, duration_s=tl.gnss_on_s),) + outages
+        gnss_on_s = 0.0
+    timeline = replace(tl, gnss_on_s=gnss_on_s, gnss_lost_s=shift(tl.gnss_lost_s), rvs_on_s=shift(tl.rvs_on_s),
+                       gnss_outage=outages,
                        gnss_fault=tuple(replace(f, start_s=f.start_s + hold_s) for f in tl.gnss_fault))
     rvs = replace(scn.rvs, outages=tuple((s + hold_s, d) for s, d in scn.rvs.outages))
     return replace(scn, trajectory=traj, timeline=timeline, rvs=rvs)
@@ -128,6 +139,7 @@ class EmulatorConfig:
     gnss_url: str = "udpout:127.0.0.1:14562"
     duration_s: float | None = None
     ground_hold_s: float | None = None
+    gnss_on_ground: bool = True                 # the receiver has a fix during the ground hold
     wait_peer_s: float = 0.0
     require_peer: bool = False
     linger_s: float = 1.0
@@ -326,6 +338,7 @@ class EmulatorStatus:
     t_s: float | None                       # simulated time played, s from the start of play
     t_motion_s: float | None                # from the start of motion
     t_end_s: float
+    motion_start_s: float                   # the ground hold, s
     speedup: float
     mode: str                               # the daemon's mode (STATUSTEXT)
     live: dict                              # latest scored errors per output source
@@ -349,22 +362,25 @@ class Emulator:
         if hold is None:
             hold = scn.initial.alignment_s if scn.trajectory.speed_mps == 0.0 else 0.0
         self.hold_s = float(hold)
-        self.scenario = ground_hold(scn, self.hold_s)
+        self.scenario = ground_hold(scn, self.hold_s, gnss_on_ground=cfg.gnss_on_ground)
         self.flight = SimulatedFlight(self.scenario, seed=cfg.seed)
         self.traj = self.flight.traj
         self.t_end_s = float(self.traj.duration_s if cfg.duration_s is None
                              else min(cfg.duration_s, self.traj.duration_s))
-        self.scorer = Scorer(self.traj, speedup=cfg.speedup, motion_start_s=self.hold_s)
+        devices = {"imu": cfg.clocks.imu_minus_fc_s} if cfg.protocol == "serial-frames" else {}
+        self.scorer = Scorer(self.traj, speedup=cfg.speedup, motion_start_s=self.hold_s, device_clocks_s=devices)
         self._mav = mavlink.MAVLink(None, srcSystem=cfg.system_id, srcComponent=cfg.component_id)
         self._rx_mav = mavlink.MAVLink(None)
         self._rx_mav.robust_parsing = True
         self.streams = self._make_streams()
+        self._streams_by_name = {st.name: st for st in self.streams.values()}
         self._imu_sums = {name: _ImuSum() for name in ("HIGHRES_IMU", "SCALED_IMU")}
         self._pending_rvs: RadarAltitude | None = None
         self._kns_counter = {"imu": 0, "rvs": 0}
         self.sent: dict[str, _SendStat] = {}
-        self.requests: list[dict] = []
-        self.commands: list[dict] = []
+        self.requests: deque[dict] = deque(maxlen=1000)       # the latest stream requests
+        self.commands: deque[dict] = deque(maxlen=1000)       # the latest other commands
+        self.commands_total = 0
         self.timesync = {"requests_answered": 0, "replies_received": 0, "rtt_max_s": None}
         self._ts_sent: dict[int, float] = {}
         self.late = {"n": 0, "late_5ms": 0, "late_50ms": 0, "max_s": 0.0, "sum_s": 0.0}
@@ -384,6 +400,7 @@ class Emulator:
         self.fc_link = None
         self.device_links: dict = {}
         self.wall_s: float | None = None
+        self.cpu_s: float | None = None
 
     # --- streams ------------------------------------------------------------------
     def _make_streams(self) -> dict[int, Stream]:
@@ -410,10 +427,7 @@ class Emulator:
         return {s.msg_id: s for s in streams}
 
     def _stream(self, name: str) -> Stream | None:
-        for s in self.streams.values():
-            if s.name == name:
-                return s
-        return None
+        return self._streams_by_name.get(name)
 
     # --- clocks -------------------------------------------------------------------
     def fc_now_s(self) -> float:
@@ -546,7 +560,8 @@ class Emulator:
         return self._mav.gps_input_encode(
             round(fc_s * 1e6), 0, dop, round(tow_s * 1e3), week, G.GPS_FIX_TYPE_3D_FIX,
             round(math.degrees(fix.lat_rad) * 1e7), round(math.degrees(fix.lon_rad) * 1e7),
-            fix.h_m, 0.0, 0.0, vn, ve, vd, fix.sigma_vel_mps, fix.sigma_h_m, fix.sigma_v_m, fix.num_sats)
+            fix.h_m, 0.0, 0.0, vn, ve, vd, fix.sigma_vel_mps or 0.0, fix.sigma_h_m or 0.0, fix.sigma_v_m or 0.0,
+            fix.num_sats if fix.num_sats is not None else 255)
 
     def _gps_raw_int(self, fix: GnssFix | None, fc_s: float):
         if fix is None:
@@ -655,11 +670,15 @@ class Emulator:
                 if s.interval_s is None:
                     next_fc[s.name] = fc
                     continue
-                if fc >= next_fc[s.name]:
+                if fc >= next_fc[s.name] - 1e-9:
                     self._send_clocked(s.name, fc)
-                    next_fc[s.name] = max(next_fc[s.name] + s.interval_s, fc)
+                    # keep the schedule through a late wake; after a stall of more than an
+                    # interval, start it again from now (no burst of stale messages)
+                    nxt = next_fc[s.name] + s.interval_s
+                    next_fc[s.name] = nxt if nxt > fc else fc + s.interval_s
             wake = min([next_fc[s.name] for s in clocked if s.interval_s is not None], default=fc + 1.0)
-            await self._sleep(min(max((wake - self.fc_now_s()) / self.cfg.speedup, 0.0005), 0.05))
+            # wake at the next send, and at least every 50 ms to see changed intervals
+            await self._sleep(min(max((wake - self.fc_now_s()) / self.cfg.speedup, 0.0), 0.05))
 
     def _send_clocked(self, name: str, fc_s: float) -> None:
         if name == "HEARTBEAT":
@@ -751,6 +770,7 @@ class Emulator:
             result = G.MAV_RESULT_UNSUPPORTED
         entry["result"] = G.enums["MAV_RESULT"][result].name
         self.commands.append(entry)
+        self.commands_total += 1
         ack = self._mav.command_ack_encode(cmd, result, 0, 0, src[0], src[1])
         self._send("COMMAND_ACK", self._pack(ack), fc_rx_s)
 
@@ -823,6 +843,7 @@ class Emulator:
         t = self._t_played_s
         return EmulatorStatus(
             phase=self.phase, t_s=t, t_motion_s=None if t is None else t - self.hold_s, t_end_s=self.t_end_s,
+            motion_start_s=self.hold_s,
             speedup=self.cfg.speedup, mode=self.scorer.mode, live=dict(self.scorer.live), sent_hz=sent_hz,
             received_hz=rx_hz, late_max_s=late, peer=self._peer_seen.is_set())
 
@@ -854,8 +875,8 @@ class Emulator:
     async def run(self) -> dict:
         """Open the links, wait for the daemon if asked, play the flight, listen
         ``linger_s`` more, and return the report."""
-        cfg = self.cfg
         mono_start = self._clock()
+        cpu_start = time.process_time()
         await self._open_links()
         self._mono_open = self._clock()
         try:
@@ -876,6 +897,7 @@ class Emulator:
         self.scorer.flush()
         self.phase = "done"
         self.wall_s = self._clock() - mono_start
+        self.cpu_s = time.process_time() - cpu_start
         return self.report()
 
     async def _fly(self) -> None:
@@ -923,10 +945,12 @@ class Emulator:
         summary = self.scorer.summary()
         return {
             "scenario": self.scenario.name, "seed": cfg.seed, "protocol": cfg.protocol, "speedup": cfg.speedup,
-            "target": cfg.target_url, "wall_s": self.wall_s, "motion_start_s": self.hold_s,
+            "target": cfg.target_url, "wall_s": self.wall_s, "cpu_s": self.cpu_s, "motion_start_s": self.hold_s,
             "t_end_s": self.t_end_s, "t_played_s": end, "completed": end >= self.t_end_s - 1.0,
             "timeline": {"gnss_on_s": tl.gnss_on_s, "gnss_lost_s": lost,
-                         "gnss_outage": [[o.start_s, o.duration_s] for o in tl.gnss_outage]},
+                         "gnss_outage": [[o.start_s, o.duration_s] for o in tl.gnss_outage],
+                         "gnss_on_ground": cfg.gnss_on_ground and self.hold_s > 0,
+                         "scenario_gnss_on_after_motion_s": cfg.scenario.timeline.gnss_on_s},
             "distance_m": self.distance_m(self.hold_s, end),
             "distance_after_gnss_loss_m": None if lost is None else self.distance_m(lost, end),
             "sent": {k: v.as_dict() for k, v in sorted(self.sent.items())},
@@ -939,8 +963,9 @@ class Emulator:
             "peer_seen": self._peer_seen.is_set(),
             "streams": {s.name: {"interval_s": s.interval_s, "achieved_hz": s.achieved_hz()}
                         for s in self.streams.values()},
-            "stream_requests": self.requests,
-            "commands": self.commands,
+            "stream_requests": list(self.requests),
+            "commands": list(self.commands),
+            "commands_total": self.commands_total,
             "timesync": self.timesync,
             "clocks": {"fc_boot_s": cfg.clocks.fc_boot_s, "fc_at_flight_start_s": self._fc_flight0_s,
                        "gps_start_utc": cfg.clocks.gps_start_utc},

@@ -18,11 +18,13 @@ inside, degrees in the report (``_deg``). Times ``t_s`` are simulated seconds fr
 of play (the truth trajectory's time); ``t_motion_s`` is from the start of motion.
 
 Time bases. A message's timestamp (``time_usec``, ``time_boot_ms``) is interpreted, in
-this order, as (1) the flight controller's clock, if that puts its age (arrival minus
-valid time) inside the plausible window; (2) the daemon's clock mapped onto the flight
+this order, as (1) the flight controller's clock, or another device clock the emulator
+plays (the KNS IMU's, in serial-frames mode), if that puts its age (arrival minus valid
+time) inside the plausible window; (2) the daemon's clock mapped onto the flight
 controller's by a straight line fitted to the TIMESYNC exchanges (what PX4 does with a
 companion's timestamps); (3) otherwise its arrival time (age 0). The count of each is in
-the report (``time_base``), and the age statistics with it.
+the report (``time_base``), and the age statistics with it, in device and in wall
+seconds.
 
 ODOMETRY position is scored in the local NED frame of the daemon's origin: the origin it
 sent with SET_GPS_GLOBAL_ORIGIN if it did, else the origin implied by the first
@@ -64,15 +66,14 @@ def ned_to_paper(v_ned) -> np.ndarray:
 
 
 def mode_from_text(text: str) -> str | None:
-    """The mode a STATUSTEXT announces (``... -> rvs``, ``mode: gnss``, or the single mode
-    name it contains), or None when it announces none."""
+    """The mode a STATUSTEXT announces (``KNS gnss->rvs: ...``, ``mode: gnss``), or None
+    when it announces none (a fault text naming GNSS is not a mode change)."""
     low = text.lower()
     for pattern in (_MODE_ARROW, _MODE_WORD):
         for word in pattern.findall(low):
             if word in MODES:
                 return word
-    named = {w for w in re.findall(r"[a-z_]+", low) if w in MODES}
-    return named.pop() if len(named) == 1 else None
+    return None
 
 
 def upper_triangle_to_matrix(values) -> np.ndarray:
@@ -96,12 +97,14 @@ def positive_definite(m: np.ndarray) -> bool:
 
 
 class ClockMap:
-    """The daemon's clock onto the flight controller's (both s): a least-squares line over
-    the latest TIMESYNC pairs. With fewer than ``min_pairs`` pairs, or when they span less
-    than ``min_span_s`` of the daemon's clock, the slope is the prior (the speedup: a
-    real-time daemon clock against a device clock running K times faster)."""
+    """The daemon's clock onto the flight controller's (both s): slope by least squares
+    over the latest TIMESYNC pairs, offset by their lower envelope (a reading is the
+    flight controller's clock when the daemon's message arrived, so it is late by the
+    one-way delay, never early). With fewer than ``min_pairs`` pairs, or when they span
+    less than ``min_span_s`` of the daemon's clock, the slope is the prior (the speedup:
+    a real-time daemon clock against a device clock running K times faster)."""
 
-    def __init__(self, slope_prior: float, *, window: int = 64, min_pairs: int = 4,
+    def __init__(self, slope_prior: float, *, window: int = 128, min_pairs: int = 4,
                  min_span_s: float = 0.5):
         self.slope_prior = float(slope_prior)
         self.min_pairs = min_pairs
@@ -110,15 +113,18 @@ class ClockMap:
         self._fit: tuple[float, float, float] | None = None    # (peer0, fc0, slope)
 
     def add(self, peer_s: float, fc_s: float) -> None:
-        """One simultaneous reading of the daemon's clock and the flight controller's, s."""
+        """One reading: the daemon's clock ``peer_s`` and the flight controller's when it
+        arrived, ``fc_s`` (s)."""
         self._pairs.append((float(peer_s), float(fc_s)))
         p = np.array(self._pairs)
-        peer0, fc0 = p[:, 0].mean(), p[:, 1].mean()
-        slope = self.slope_prior
+        peer0 = p[-1, 0]
         dp = p[:, 0] - peer0
+        slope = self.slope_prior
         if len(p) >= self.min_pairs and np.ptp(p[:, 0]) >= self.min_span_s:
-            slope = float(np.dot(dp, p[:, 1] - fc0) / np.dot(dp, dp))
-        self._fit = (float(peer0), float(fc0), slope)
+            dp_c, df_c = dp - dp.mean(), p[:, 1] - p[:, 1].mean()
+            slope = float(np.dot(dp_c, df_c) / np.dot(dp_c, dp_c))
+        fc0 = float(np.min(p[:, 1] - slope * dp))
+        self._fit = (float(peer0), fc0, slope)
 
     @property
     def slope(self) -> float | None:
@@ -227,12 +233,16 @@ class Scorer:
     """
 
     def __init__(self, traj, *, speedup: float = 1.0, motion_start_s: float = 0.0,
-                 series_cap: int = 200_000, age_window_s: tuple[float, float] | None = None):
+                 series_cap: int = 200_000, age_window_s: tuple[float, float] | None = None,
+                 device_clocks_s: dict[str, float] | None = None):
         self.traj = traj
         self.speedup = float(speedup)
         self.motion_start_s = float(motion_start_s)
         k = self.speedup
-        self.age_window_s = age_window_s or (-0.05 - 0.01 * k, 1.0 + 0.1 * k)
+        # plausible age of an output, device s: a little early (rounding) to 10 s + 3 s wall late
+        self.age_window_s = age_window_s or (-0.05 - 0.01 * k, 10.0 + 3.0 * k)
+        #: other device clocks an output may be stamped on: name -> (clock - FC clock), s
+        self.device_clocks_s = dict(device_clocks_s or {})
         self.clock_map = ClockMap(slope_prior=k)
         self.fc_flight0_s: float | None = None
         self.origin_lla: tuple[float, float, float] | None = None   # rad, rad, m
@@ -246,7 +256,8 @@ class Scorer:
         self._series_rows = {s: 0 for s in SOURCES}
         self._series_cap = series_cap
         self.counts: dict[str, int] = {}
-        self.time_base = {s: {"fc": 0, "timesync": 0, "rx": 0} for s in SOURCES}
+        self.time_base = {s: {"fc": 0, **{f"{n}_clock": 0 for n in self.device_clocks_s}, "timesync": 0, "rx": 0}
+                          for s in SOURCES}
         self.age = {s: _Stat() for s in SOURCES}
         self._age_sum = {s: 0.0 for s in SOURCES}
         self.checks = {
@@ -320,19 +331,19 @@ class Scorer:
         that gives a plausible age; counts the bases used and the ages."""
         lo, hi = self.age_window_s
         out = fc_rx_s.copy()
-        age = fc_rx_s - stamp_s
-        fc_ok = (stamp_s > 0) & (age >= lo) & (age <= hi)
-        out[fc_ok] = stamp_s[fc_ok]
-        mapped = self.clock_map.to_fc(stamp_s)
-        ts_ok = np.zeros_like(fc_ok)
-        if mapped is not None:
-            age_m = fc_rx_s - mapped
-            ts_ok = ~fc_ok & (stamp_s > 0) & (age_m >= lo) & (age_m <= hi)
-            out[ts_ok] = mapped[ts_ok]
+        done = stamp_s <= 0
         tb = self.time_base[source]
-        tb["fc"] += int(fc_ok.sum())
-        tb["timesync"] += int(ts_ok.sum())
-        tb["rx"] += int((~fc_ok & ~ts_ok).sum())
+        candidates = [("fc", stamp_s)] + [(f"{n}_clock", stamp_s - off) for n, off in self.device_clocks_s.items()]
+        mapped = self.clock_map.to_fc(stamp_s)
+        if mapped is not None:
+            candidates.append(("timesync", mapped))
+        for name, t_fc in candidates:
+            age = fc_rx_s - t_fc
+            ok = ~done & (age >= lo) & (age <= hi)
+            out[ok] = t_fc[ok]
+            tb[name] += int(ok.sum())
+            done |= ok
+        tb["rx"] += int((~done).sum())
         self.age[source].add(fc_rx_s - out)
         self._age_sum[source] += float(np.sum(fc_rx_s - out))
         return out
@@ -581,7 +592,9 @@ class Scorer:
         age = {}
         for s, st in self.age.items():
             if st.n:
-                age[s] = {"mean_s": self._age_sum[s] / st.n, "max_s": st.max}
+                mean = self._age_sum[s] / st.n
+                age[s] = {"mean_s": mean, "max_s": st.max, "mean_wall_s": mean / self.speedup,
+                          "max_wall_s": st.max / self.speedup}
         return {
             "axes": f"errors NED (estimate - truth); *_paper_*: {AXES_PAPER}",
             "received": dict(sorted(self.counts.items())),
@@ -645,7 +658,7 @@ def write_plot(scorer: Scorer, path: Path, *, title: str, t_end_s: float,
             rows = scorer.series(src)
             if not len(rows) or not np.isfinite(rows[:, col]).any():
                 continue
-            y = np.abs(rows[:, col]) if log else rows[:, col]
+            y = np.maximum(np.abs(rows[:, col]), 1e-3) if log else rows[:, col]
             ax.plot(rows[:, 0] - t0, y, lw=0.8, color=styles[src][1], label=styles[src][0])
             if col == 1 and src == "odometry" and np.isfinite(rows[:, 7]).any():
                 ax.plot(rows[:, 0] - t0, rows[:, 7], lw=0.8, ls="--", color="tab:red",
@@ -668,7 +681,8 @@ def write_plot(scorer: Scorer, path: Path, *, title: str, t_end_s: float,
             ax.axvline(gnss_lost_s - t0, color="k", ls=":", lw=1.0)
         axes[0].text(gnss_lost_s - t0, 1.0, " GNSS lost", transform=axes[0].get_xaxis_transform(),
                      va="top", fontsize=8)
-    axes[0].legend(loc="upper left", fontsize=7, ncol=3)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(loc="upper left", fontsize=7, ncol=3)
     axes[-1].set_xlabel("time from start of motion, s")
     axes[0].set_title(title)
     fig.tight_layout()

@@ -1,4 +1,6 @@
 """Shared fixtures: seeded generators and the shipped scenarios' truth trajectories."""
+import os
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy: see kns_service/cli.py
 from pathlib import Path
 
 import numpy as np

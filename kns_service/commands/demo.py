@@ -1,23 +1,203 @@
-"""``kns demo``: the main job on an embedded default. Until the daemon and the emulator
-exist: a small Monte Carlo of paper-gnss through the full filter."""
+"""``kns demo``: the main job on an embedded default. Starts the daemon (``kns run --config
+config/loopback.toml``, a subprocess) and the device emulator (in this process) on
+loopback UDP, flies ``paper-rvs`` ten times faster than real time (about two minutes), shows
+a live status line, and ends with the accuracy summary against truth and the path of the
+plot. Exit status 0 when the flight completed with the daemon's outputs scored; non-zero
+(with the reason) when the daemon is not there, does not start, or fails."""
 from __future__ import annotations
 
+import asyncio
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = ROOT / "config" / "loopback.toml"
+EXIT_NO_DAEMON = 3
+EXIT_FAILED = 1
+
+
+def daemon_missing(config: Path) -> str | None:
+    """Why the daemon cannot be started, or None when it can."""
+    if importlib.util.find_spec("kns_service.commands.run") is None:
+        return "the daemon (kns run, kns_service/commands/run.py) is not built yet"
+    if not config.exists():
+        return f"the loopback configuration {config} does not exist"
+    return None
+
+
+def terrain_note(config: Path, scn) -> str | None:
+    """A warning when the daemon's flat terrain is not the scenario's (its radar heights
+    would then be off by the difference), else None."""
+    from ..config import load_config
+
+    terrain = load_config(config).fusion.terrain
+    want = scn.rvs.terrain_elevation_m
+    if terrain.grid_file or abs(terrain.elevation_m - want) < 0.5:
+        return None
+    return (f"note: the daemon's terrain ({terrain.elevation_m:g} m, [fusion.terrain] in {config.name}) is not "
+            f"the scenario's ({want:g} m): its radar-altitude aiding will be off by "
+            f"{want - terrain.elevation_m:+g} m")
+
+
+def fc_target(config: Path) -> str:
+    """The emulator's target: the daemon's flight-controller link from ``config``
+    (``udp:HOST:PORT`` there is ``udpout:HOST:PORT`` here)."""
+    from ..config import load_config
+
+    cfg = load_config(config)
+    name = cfg.output_link
+    url = cfg.input(name).url if name else "udp:127.0.0.1:14550"
+    scheme, _, rest = url.partition(":")
+    if scheme != "udp":
+        raise ValueError(f"{config}: the flight-controller link must listen on UDP (udp:HOST:PORT), got {url!r}")
+    return "udpout:" + rest
+
+
+class Daemon:
+    """``kns run --config CONFIG`` as a subprocess, its log in ``log_path``."""
+
+    def __init__(self, config: Path, log_path: Path, stats_path: Path):
+        self.cmd = [sys.executable, "-m", "kns_service.cli", "run", "--config", str(config),
+                    "--stats", str(stats_path)]
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+        self._log = None
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "wb")
+        env = dict(os.environ)
+        env.pop("NOTIFY_SOCKET", None)
+        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     start_new_session=True)
+
+    def exited(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def stop(self, timeout_s: float = 10.0) -> int | None:
+        """SIGTERM, then SIGKILL after ``timeout_s``; the exit status."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        if self._log is not None:
+            self._log.close()
+        return self.proc.returncode
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+async def _fly(cfg, daemon: Daemon, printer):
+    """Run the emulator; end it early if the daemon dies. (report, emulator, daemon died)"""
+    from sim_link.emulator import Emulator
+
+    emu = Emulator(cfg, on_status=printer)
+    died = False
+
+    async def watch():
+        nonlocal died
+        while True:
+            await asyncio.sleep(0.5)
+            if daemon.exited() is not None:
+                died = True
+                emu.stop()
+                return
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, emu.stop)
+    watcher = asyncio.create_task(watch())
+    try:
+        report = await emu.run()
+    finally:
+        watcher.cancel()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        printer.finish()
+    return report, emu, died
 
 
 def run_demo(args) -> int:
-    from .montecarlo import run_bench
-    args.scenario, args.config = "paper-gnss", "full"
-    print(f"KNS demo: {args.runs} simulated paper-gnss flights (1300 s at 100 Hz IMU) through "
-          "the SINS+GNSS filter; pure inertial until GNSS-on at 150 s.")
-    return run_bench(args)
+    from sim_link.emulator import EmulatorConfig, PeerTimeout
+    from sim_link.scenario import load_scenario
+
+    from .emulate import StatusPrinter, summary_lines
+
+    config = Path(args.config)
+    why = daemon_missing(config)
+    if why:
+        print(f"kns demo: cannot run: {why}. The demo flies the emulator against the real daemon "
+              "and will not fake it.", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    out = Path(args.out)
+    scn = load_scenario(args.scenario)
+    emu_cfg = EmulatorConfig(scenario=scn, seed=args.seed, speedup=args.speedup, target_url=fc_target(config),
+                             wait_peer_s=args.wait_peer, require_peer=True, linger_s=1.0)
+    hold = scn.initial.alignment_s if scn.trajectory.speed_mps == 0.0 else 0.0
+    flight_s = scn.trajectory.duration_s + hold
+    print(f"KNS demo: the daemon (kns run --config {config.relative_to(ROOT) if config.is_relative_to(ROOT) else config})"
+          f" and the device emulator on loopback UDP.\n"
+          f"Flying {scn.name}: {hold:.0f} s on the ground, then {scn.trajectory.duration_s:.0f} s of flight "
+          f"(GNSS from {scn.timeline.gnss_on_s:.0f} s, lost for good at {scn.timeline.gnss_lost_s:.0f} s, then "
+          f"radar altimeter + Doppler) at x{args.speedup:g}: about {flight_s / args.speedup / 60:.1f} min.",
+          flush=True)
+    note = terrain_note(config, scn)
+    if note:
+        print(note, flush=True)
+    daemon = Daemon(config, out / "daemon.log", out / "daemon_stats.json")
+    t0 = time.monotonic()
+    daemon.start()
+    printer = StatusPrinter(every_s=5.0)
+    try:
+        report, emu, died = asyncio.run(_fly(emu_cfg, daemon, printer))
+    except PeerTimeout as exc:
+        rc = daemon.stop()
+        print(f"kns demo: {exc}; daemon exit status {rc}. Its log ({daemon.log_path}):\n{daemon.log_tail()}",
+              file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as exc:
+        daemon.stop()
+        print(f"kns demo: cannot open the emulator's links ({exc}); is another demo running?", file=sys.stderr)
+        return EXIT_FAILED
+    rc = daemon.stop()
+    js, png = emu.write_report(out, report)
+    print()
+    print("\n".join(summary_lines(report)))
+    print(f"\nreport: {js}\nplot:   {png}\ndaemon log: {daemon.log_path} (exit status {rc})")
+    print(f"wall time {time.monotonic() - t0:.0f} s")
+    if note:
+        print(note)
+    if died:
+        print(f"kns demo: the daemon exited during the flight (status {rc}). Its log:\n{daemon.log_tail()}",
+              file=sys.stderr)
+        return EXIT_FAILED
+    if not report["completed"] or not report["received"].get("ODOMETRY"):
+        print("kns demo: the flight did not complete with the daemon's outputs scored", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="the main job on an embedded default")
-    p.add_argument("--runs", type=int, default=16)
-    p.add_argument("--workers", type=int, default=2)
+    p = sub.add_parser("demo", help="the daemon and the emulator on loopback: paper-rvs at x10, scored live")
+    p.add_argument("--scenario", default="paper-rvs", help="scenario name or TOML path (default paper-rvs)")
+    p.add_argument("--speedup", type=float, default=10.0, help="device clocks K times faster (default 10)")
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="the daemon's configuration")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="report, plot and daemon log")
+    p.add_argument("--wait-peer", type=float, default=90.0,
+                   help="wall seconds to wait for the daemon's first HEARTBEAT")
     p.set_defaults(func=run_demo)

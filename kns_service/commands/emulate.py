@@ -38,7 +38,7 @@ class StatusPrinter:
         live = st.live.get("global_position_int") or st.live.get("odometry") or {}
         odo = st.live.get("odometry") or {}
         t = "-" if st.t_motion_s is None else f"{st.t_motion_s:+.0f}"
-        end = st.t_end_s - (st.t_s - st.t_motion_s if st.t_s is not None else 0.0)
+        end = st.t_end_s - st.motion_start_s
         rates = " ".join(f"{name} {_fmt(st.sent_hz.get(key), '.0f' if key != 'gnss' else '.1f')}"
                          for name, key in (("IMU", "imu"), ("GNSS", "gnss"), ("RVS", "rvs")))
         outs = " ".join(f"{short} {_fmt(st.received_hz.get(name), '.0f')}"

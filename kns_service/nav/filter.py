@@ -188,7 +188,7 @@ class NavFilter:
         F = continuous_F(self.layout, self.cfg.model, quat_to_dcm(s.q_nb), f_b, w_b,
                          s.lat_rad, s.h_m, s.v_n_mps)
         Phi, _ = discretize(F, self.q_psd[: self.layout.n_ins], T)
-        key = round(T, 9)
+        key = round(T, 4)       # IMU steps jitter by microseconds: 0.1 ms classes suffice
         if key not in self._static_phi:
             self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
         q = self.q_psd
