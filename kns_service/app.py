@@ -10,20 +10,28 @@ Two layers:
   on the chunks handed in (link, bytes, receive time) and their order, so ``kns replay``
   (:mod:`kns_service.replay`) runs the very same object on a recording and reproduces the
   live solutions bit for bit.
-- :class:`App` -- the asyncio shell: transports, one reader task per input (the fusion loop:
-  each chunk is recorded, then processed inline), HEARTBEAT and TIMESYNC timers, the health
-  task (systemd STATUS and watchdog, health log, source loss, recorder flush), and a clean
-  shutdown on request (SIGTERM/SIGINT in ``kns run``).
+- :class:`App` -- the asyncio shell: transports (UDP datagrams stamped with the kernel's
+  receive time), one reader task per input (the fusion loop: each chunk is recorded, then
+  processed inline), HEARTBEAT and TIMESYNC timers, the health task (systemd STATUS and
+  watchdog, health log, source loss, recorder flush), a warm-up of the fusion core before
+  READY, and a clean shutdown on request (SIGTERM/SIGINT in ``kns run``).
+
+Within a chunk the outputs due are built first (core solution + output predictor over the
+reorder window), then the due samples enter the core, aiding samples preferably right
+after an output instant: the costly measurement updates never sit between an IMU arrival
+and the ODOMETRY it causes.
 
 Nothing happens at import.
 """
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import math
 import socket
+import struct
 import time
 from collections import deque
 from collections.abc import Callable
@@ -49,6 +57,52 @@ from .timing import KIND_OF, SourceTiming, TimeAligner
 log = logging.getLogger(__name__)
 
 UDP_RCVBUF_BYTES = 4 << 20
+SIOCGSTAMPNS = 0x8907            # linux: kernel receive time of the last datagram read
+
+
+class KernelReceiveClock:
+    """Receive stamps of a UDP socket from the kernel, on the monotonic clock.
+
+    Handed to a UDP transport as its clock: the transport reads it right after each
+    ``recvfrom``, and ``SIOCGSTAMPNS`` then gives the time the kernel received that datagram
+    (CLOCK_REALTIME, converted with the current realtime - monotonic offset). So a datagram
+    that waited in the socket while the event loop was busy keeps its true arrival time,
+    and sockets with and without a backlog are stamped alike. Falls back to the monotonic
+    clock before the socket is bound, when the ioctl fails, or when the stamp is implausible
+    (a wall-clock step)."""
+
+    def __init__(self, mono: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.time) -> None:
+        self._mono, self._wall = mono, wall
+        self._fd: int | None = None
+        self._buf = bytearray(16)
+        self.fallbacks = 0
+
+    def bind(self, sock: socket.socket) -> None:
+        """Stamp datagrams of ``sock`` (the first ioctl switches kernel stamping on)."""
+        import fcntl
+        self._ioctl = fcntl.ioctl
+        self._fd = sock.fileno()
+        try:
+            self._ioctl(self._fd, SIOCGSTAMPNS, self._buf)
+        except OSError:
+            pass
+
+    def __call__(self) -> float:
+        now = self._mono()
+        if self._fd is None:
+            return now
+        try:
+            self._ioctl(self._fd, SIOCGSTAMPNS, self._buf)
+        except OSError:
+            self.fallbacks += 1
+            return now
+        sec, nsec = struct.unpack_from("qq", self._buf)
+        t = sec + nsec * 1e-9 - (self._wall() - now)
+        if not now - 1.0 <= t <= now + 1e-3:
+            self.fallbacks += 1
+            return now
+        return t
 
 
 def make_codec(inp: InputConfig):
@@ -73,7 +127,7 @@ def make_codec(inp: InputConfig):
 
 @dataclass
 class Link:
-    """One input at run time: its config, codec and (live only) transport."""
+    """One input at run time: its config, codec, fused kinds and processing counts."""
 
     cfg: InputConfig
     codec: object
@@ -138,23 +192,30 @@ class NavPipeline:
                 continue
             if aligner.add(link, s) == "primary":
                 primary = True
-        released = aligner.release()
+        emitted = False
+        if primary:
+            # outputs first, from the core as it is and the predictor over everything still
+            # in the window (the new IMU sample included): the measurement updates that
+            # the release below may trigger add nothing to this output's latency, and
+            # aiding samples are released right after an output instant, so that their
+            # updates are done before the next one is due
+            emitted = self._outputs(t_rx_s)
+        released = aligner.release(hold_aiding=self.last_solution is not None and not emitted)
         if released:
             push = self.core.push
             for t_s, s in released:
                 push(s, t_s)
             if len(self.core.modes.transitions) != self._n_transitions:
                 self._mode_changes(t_rx_s)
-        if primary:
-            self._outputs(t_rx_s)
 
-    def _outputs(self, t_rx_s: float) -> None:
+    def _outputs(self, t_rx_s: float) -> bool:
+        """Build and send the streams due at ``t_rx_s``; whether it was an output instant."""
         names = self.output.due(t_rx_s)
         if not names:
-            return
+            return False
         sol = self.core.solution()
         if sol is None:
-            return
+            return False
         sol = self.aligner.predictor.predict(sol, self._bias())
         self.last_solution = sol
         self.counters["output_instants"] += 1
@@ -165,6 +226,7 @@ class NavPipeline:
             self._send(self.output_link, f, now)
         if frames and self._clock is not None and "ODOMETRY" in names:
             self.latencies_s.append(self._clock() - t_rx_s)
+        return True
 
     def _bias(self):
         """(gyro bias rad/s, accel bias m/s^2) estimated by the filter, for the predictor."""
@@ -265,6 +327,10 @@ class _Stop(Exception):
     """Raised inside the task group to end it."""
 
 
+class StartupError(RuntimeError):
+    """An input could not be opened (the message names it and why)."""
+
+
 @dataclass
 class _Periodic:
     period_s: float
@@ -303,10 +369,18 @@ class App:
         self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
                                     on_event=self._on_event, clock=self.clock,
                                     wall_clock=self.wall_clock)
-        self.transports = {i.name: transport_for_url(i.url, clock=self.clock) for i in self.cfg.inputs}
+        self._rx_clocks: dict[str, KernelReceiveClock] = {}
+        self.transports = {}
+        for i in self.cfg.inputs:
+            clock = self.clock
+            if self.cfg.timing.kernel_rx_timestamps and i.url.startswith("udp") \
+                    and self.clock is time.monotonic:
+                clock = self._rx_clocks[i.name] = KernelReceiveClock()
+            self.transports[i.name] = transport_for_url(i.url, clock=clock)
         self.notify = SdNotify(self.env)
         self.loss = HealthMonitor(self.cfg.health.source_timeout_s)
         self.health_log = HealthMonitor(self.cfg.health.source_timeout_s)
+        self.health_status = HealthMonitor(self.cfg.health.source_timeout_s)
         self.ready = asyncio.Event()
         self._stop: asyncio.Event | None = None
         self._stop_reason = ""
@@ -349,9 +423,16 @@ class App:
             self.recorder.event(self.clock(), "start", f"kns {_version()} started")
         try:
             for name, tr in self.transports.items():
-                await tr.open()
+                try:
+                    await tr.open()
+                except OSError as exc:
+                    raise StartupError(f"input {name}: cannot open {tr.url}: {exc}") from exc
                 if isinstance(tr, UdpTransport):
-                    _enlarge_rcvbuf(tr)
+                    sock = _udp_socket(tr)
+                    if sock is not None:
+                        _enlarge_rcvbuf(sock)
+                        if name in self._rx_clocks:
+                            self._rx_clocks[name].bind(sock)
                 log.info("input %s: %s (%s, kinds %s)", name, tr.url, self.cfg.input(name).protocol,
                          ", ".join(self.cfg.input(name).fused_kinds))
             log.info("outputs on %s as system %d component %d: ODOMETRY %g Hz (%s/BODY_FRD, %s), "
@@ -361,6 +442,11 @@ class App:
                      self.cfg.output.odometry_frame, self.cfg.output.estimator_type,
                      self.cfg.output.global_position_rate_hz, self.cfg.output.gps_input_rate_hz,
                      self.cfg.output.estimator_status_rate_hz)
+            self._warm_up()
+            # everything loaded so far (modules, dialects, the core) is never garbage: keep
+            # it out of the collector's full passes, which would otherwise stall the loop
+            gc.collect()
+            gc.freeze()
             self.notify.ready(self.pipeline.status_line())
             self.ready.set()
             try:
@@ -377,6 +463,41 @@ class App:
                 pass
         finally:
             await self._shutdown()
+
+    def _warm_up(self) -> None:
+        """Run a throwaway fusion core through a synthetic stationary alignment and a few
+        GNSS fixes, and build each output once, so that the first real alignment does not
+        stall the fusion loop for the one-off compilation and lazy loading (~0.2 s)."""
+        from dataclasses import replace as _replace
+
+        from drivers.samples import GnssFix, ImuSample
+        t0 = time.perf_counter()
+        try:
+            fc = self.cfg.fusion
+            core = FusionCore(fc)
+            dt = 1.0 / fc.imu_rate_hz
+            lat, lon, h = (math.radians(fc.alignment.position[0]), math.radians(fc.alignment.position[1]),
+                           fc.alignment.position[2]) if fc.alignment.position else (0.8, 0.7, 100.0)
+            fix = GnssFix(t_device_s=0.0, t_rx_s=0.0, source="warmup/gnss", lat_rad=lat,
+                          lon_rad=lon, h_m=h, v_ned_mps=(0.0, 0.0, 0.0), sigma_h_m=1.0,
+                          sigma_v_m=2.0, sigma_vel_mps=0.1, fix_type=3, ready=True, t_valid_s=0.0)
+            core.push(fix, 0.0)
+            n = int((fc.alignment.static_s + 3.0) / dt)
+            for k in range(1, n + 1):
+                t = k * dt
+                core.push(ImuSample(t_device_s=t, t_rx_s=t, source="warmup/imu",
+                                    dtheta_b_rad=(0.0, 0.0, 0.0), dv_b_mps=(0.0, 0.0, -9.80665 * dt),
+                                    dt_s=dt), t)
+                if k % int(1.0 / dt) == 0:
+                    core.push(_replace(fix, t_device_s=t, t_valid_s=t), t)
+            sol = core.solution()
+            if sol is not None:
+                out = MavlinkOutput(self.cfg.output, wall_clock=self.wall_clock)
+                out.frames(sol, list(out._builders), 0)
+            log.info("warm-up: fusion core aligned and outputs built in %.2f s (mode %s)",
+                     time.perf_counter() - t0, sol.mode if sol is not None else "align")
+        except Exception as exc:                       # never let the warm-up block a start
+            log.warning("warm-up failed (%s: %s); continuing", type(exc).__name__, exc)
 
     async def _stopper(self) -> None:
         await self._stop.wait()
@@ -409,6 +530,7 @@ class App:
             "paths": [str(p) for p in self.recorder.paths], "records": self.recorder.records,
             "write_errors": self.recorder.write_errors}
         s["sd_notify"] = {"sent": self.notify.sent, "errors": self.notify.errors}
+        s["kernel_rx_stamp_fallbacks"] = {n: c.fallbacks for n, c in self._rx_clocks.items()}
         return s
 
     # --- tasks ---------------------------------------------------------------------------
@@ -455,6 +577,8 @@ class App:
         logline = _Periodic(h.log_period_s)
         flush = _Periodic(self.cfg.recorder.flush_period_s)
         logline.next_s = self.clock() + h.log_period_s
+        self.health_log.update(self.pipeline.codec_counts(), self.clock())
+        self.health_status.update(self.pipeline.codec_counts(), self.clock())
         while True:
             await asyncio.sleep(min(0.25, h.source_timeout_s / 2))
             now = self.clock()
@@ -473,7 +597,11 @@ class App:
                 self.pipeline.statustext(text, "warning" if event == "lost" else "info", now)
                 self._on_event(now, "source", text)
             if status.due(now):
-                self.notify.status(self.pipeline.status_line())
+                self.health_status.update(counts, now)
+                lost = self.loss.lost_sources()
+                self.notify.status(f"{self.pipeline.status_line()} | sources "
+                                   f"{format_rates(self.health_status.rates()) or 'none'}"
+                                   + (f" | lost {' '.join(lost)}" if lost else ""))
             if logline.due(now):
                 self.health_log.update(counts, now)
                 p = self.pipeline
@@ -491,14 +619,17 @@ class App:
                 self.recorder.flush()
 
 
-def _enlarge_rcvbuf(tr: UdpTransport) -> None:
+def _udp_socket(tr: UdpTransport) -> socket.socket | None:
+    """The socket of an open UDP transport (drivers.transports exposes no accessor yet)."""
+    return getattr(getattr(tr, "_transport", None), "get_extra_info", lambda k: None)("socket")
+
+
+def _enlarge_rcvbuf(sock: socket.socket) -> None:
     """Ask for a larger UDP receive buffer (bursts at 1 kHz); capped by net.core.rmem_max."""
-    sock = getattr(getattr(tr, "_transport", None), "get_extra_info", lambda k: None)("socket")
-    if sock is not None:
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
-        except OSError as exc:
-            log.debug("SO_RCVBUF: %s", exc)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+    except OSError as exc:
+        log.debug("SO_RCVBUF: %s", exc)
 
 
 def _version() -> str:

@@ -129,12 +129,19 @@ class TimingConfig:
     online from (device time, receive time) pairs: rate by exponentially weighted least
     squares, offset by the lower envelope of the receive delays."""
 
+    kernel_rx_timestamps: bool = param(True, doc="stamp UDP datagrams with the kernel's receive "
+                                                 "time (SIOCGSTAMPNS) rather than when the event "
+                                                 "loop reads them")
     primary_imu: str = param("", doc="sample source of the IMU that drives the fusion "
                                      "timeline, e.g. 'fc/HIGHRES_IMU:0'; empty = the first "
                                      "IMU source heard")
     reorder_window_s: float = param(0.01, min=0.0, max=0.5, unit="s",
                                     doc="monotonic time samples are held to be put in "
                                         "valid-time order; the outputs are predicted over it")
+    aiding_defer_s: float = param(0.025, min=0.0, max=1.0, unit="s",
+                                  doc="an aiding sample may wait this long (monotonic) beyond "
+                                      "the window for the next output instant, so that its "
+                                      "update runs right after an output; 0 = never")
     late_drop_s: float = param(0.5, min=0.0, max=10.0, unit="s",
                                doc="a sample later than this (monotonic s) behind the fusion "
                                    "core is dropped; less late ones are fused at the core's time")

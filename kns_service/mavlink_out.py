@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .nav.earth import ned_offset_m
+from .nav.earth import A_M, E2
 
 MODE_NUMBER = {"align": 0, "inertial": 1, "gnss": 2, "rvs": 3}
 SEVERITY = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4,
@@ -60,6 +60,25 @@ def from_upper_triangle(u) -> np.ndarray:
     return m
 
 
+def _ecef(lat_rad: float, lon_rad: float, h_m: float) -> tuple[float, float, float]:
+    r_e = A_M / math.sqrt(1.0 - E2 * math.sin(lat_rad) ** 2)
+    cl = math.cos(lat_rad)
+    return ((r_e + h_m) * cl * math.cos(lon_rad), (r_e + h_m) * cl * math.sin(lon_rad),
+            (r_e * (1.0 - E2) + h_m) * math.sin(lat_rad))
+
+
+def ned_from_origin_m(lat_rad: float, lon_rad: float, h_m: float, origin) -> tuple[float, float, float]:
+    """NED position (m) of a point relative to ``origin`` (lat_rad, lon_rad, h_m), exact
+    through ECEF (scalar form of ``kns_service.nav.earth.ned_offset_m``)."""
+    lat0, lon0, h0 = origin
+    x, y, z = _ecef(lat_rad, lon_rad, h_m)
+    x0, y0, z0 = _ecef(lat0, lon0, h0)
+    dx, dy, dz = x - x0, y - y0, z - z0
+    sl, cl, so, co = math.sin(lat0), math.cos(lat0), math.sin(lon0), math.cos(lon0)
+    return (-sl * co * dx - sl * so * dy + cl * dz, -so * dx + co * dy,
+            -cl * co * dx - cl * so * dy - sl * dz)
+
+
 def _rz(angle_rad: float) -> np.ndarray:
     c, s = math.cos(angle_rad), math.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -79,21 +98,37 @@ def euler_from_psi_jacobian(euler_rad) -> np.ndarray:
     the attitude about the NED axes. psi_n = M d(euler) with M's columns the NED directions
     of the roll (body x), pitch (once-yawed y) and yaw (down) axes."""
     _, pitch, yaw = euler_rad
-    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
-    m = np.array([[cy * cp, -sy, 0.0],
-                  [sy * cp, cy, 0.0],
-                  [-sp, 0.0, 1.0]])
-    return np.linalg.inv(m)
+    cy, sy, cp, tp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.tan(pitch)
+    # the inverse of [[cy cp, -sy, 0], [sy cp, cy, 0], [-sin p, 0, 1]], in closed form
+    return np.array([[cy / cp, sy / cp, 0.0],
+                     [-sy, cy, 0.0],
+                     [cy * tp, sy * tp, 1.0]])
 
 
 def _skew(v) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+UNKNOWN_ANGLE_VAR_RAD2 = math.pi ** 2
+
+
+def attitude_covariance(sol) -> np.ndarray:
+    """The attitude-error covariance (psi_n, rad^2) as reported to the autopilot: an axis
+    the filter holds at zero variance (the heading while it is still unknown at rest) is
+    reported unknown, with variance pi^2 and no correlations."""
+    p = np.array(sol.cov_att_rad2, dtype=float)
+    held = ~(np.diag(p) > 0.0)
+    if held.any() and np.isfinite(p).all():
+        p[held, :] = 0.0
+        p[:, held] = 0.0
+        p[held, held] = UNKNOWN_ANGLE_VAR_RAD2
+    return p
+
+
 def pose_covariance(sol, R_fn: np.ndarray) -> np.ndarray:
     """6x6 covariance of (x, y, z in the output frame (m), roll, pitch, yaw (rad)); NaN
     everywhere when the filter does not estimate position or attitude."""
-    p_pos, p_psi = np.asarray(sol.cov_pos_ned_m2), np.asarray(sol.cov_att_rad2)
+    p_pos, p_psi = np.asarray(sol.cov_pos_ned_m2), attitude_covariance(sol)
     out = np.zeros((6, 6))
     if not (np.isfinite(p_pos).all() and np.isfinite(p_psi).all()):
         out[:] = np.nan
@@ -108,7 +143,7 @@ def velocity_covariance(sol, C_bn: np.ndarray, v_b, rate_sigma_radps: float) -> 
     """6x6 covariance of (body-frame velocity (m/s), body rates (rad/s)): the NED velocity
     covariance rotated to the body, plus the attitude uncertainty's share
     ``[v_b x] C_bn P_psi C_nb [v_b x]^T``; rates with ``rate_sigma_radps``."""
-    p_v, p_psi = np.asarray(sol.cov_vel_ned_m2ps2), np.asarray(sol.cov_att_rad2)
+    p_v, p_psi = np.asarray(sol.cov_vel_ned_m2ps2), attitude_covariance(sol)
     out = np.zeros((6, 6))
     if not np.isfinite(p_v).all():
         out[:] = np.nan
@@ -233,9 +268,7 @@ class MavlinkOutput:
 
     def local_position(self, sol) -> np.ndarray:
         """Position (m) in the ODOMETRY frame relative to the origin."""
-        lat0, lon0, h0 = self.origin
-        p_ned = ned_offset_m(sol.lat_rad, sol.lon_rad, sol.h_m, lat0, lon0, h0)
-        return self._R_fn @ p_ned
+        return self._R_fn @ np.array(ned_from_origin_m(sol.lat_rad, sol.lon_rad, sol.h_m, self.origin))
 
     def odometry(self, sol, time_usec: int):
         """ODOMETRY message of ``sol`` (see the module docstring)."""

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import struct
+import time
 import uuid
 import zlib
 from dataclasses import dataclass
@@ -139,7 +140,6 @@ class Recorder:
 
     def __init__(self, cfg, links: list[str], *, config_text: str = "", config_source: str = "",
                  wall_clock=None, version: str = "") -> None:
-        import time
         self.cfg = cfg
         self.links = list(links)
         self._index = {name: k for k, name in enumerate(self.links)}

@@ -43,24 +43,39 @@ class ReplayResult:
     @property
     def identical(self) -> bool:
         """Whether the replayed solutions equal the recorded ones, float for float."""
-        return bool(self.recorded) and len(self.recorded) == len(self.solutions) and all(
-            solutions_identical(a, b) for a, b in zip(self.recorded, self.solutions))
+        return bool(self.recorded) and self.first_difference() is None
+
+    def first_difference(self) -> tuple[int, str] | None:
+        """(index, field) of the first replayed solution differing from the recorded one,
+        ``(n, "count")`` when only the numbers differ, or None."""
+        for k, (a, b) in enumerate(zip(self.recorded, self.solutions)):
+            name = differing_field(a, b)
+            if name is not None:
+                return k, name
+        if len(self.recorded) != len(self.solutions):
+            return min(len(self.recorded), len(self.solutions)), "count"
+        return None
 
 
-def solutions_identical(a, b) -> bool:
-    """Field-by-field exact equality of two NavSolutions (NaN equal to NaN, -0.0 to 0.0)."""
+def differing_field(a, b) -> str | None:
+    """The first field in which two NavSolutions differ exactly (NaN equal to NaN), or None."""
     import numpy as np
     for name in a.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
         if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
             if not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True):
-                return False
+                return name
         elif isinstance(x, tuple):
             if len(x) != len(y) or any(not _same(p, q) for p, q in zip(x, y)):
-                return False
+                return name
         elif not _same(x, y):
-            return False
-    return True
+            return name
+    return None
+
+
+def solutions_identical(a, b) -> bool:
+    """Field-by-field exact equality of two NavSolutions (NaN equal to NaN, -0.0 to 0.0)."""
+    return differing_field(a, b) is None
 
 
 def _same(x, y) -> bool:

@@ -40,11 +40,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from drivers.samples import ImuSample, TimeSync
 
-from .nav.attitude import quat_to_euler
 from .nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2, radii_scalar_m
 
 log = logging.getLogger(__name__)
@@ -53,16 +50,24 @@ log = logging.getLogger(__name__)
 class ClockModel:
     """Device clock -> monotonic clock of one clock domain (see the module docstring).
 
-    ``tau_s``: forgetting time constant of the rate fit, monotonic s; ``rise_s_per_s``: how
+    The rate: exponentially forgetting least squares on every pair at first; once the pairs
+    span three bins of ``bin_s`` (monotonic), least squares on the fastest pair of each of
+    the last ``tau_s / bin_s`` bins -- a slope of the delay floor, which a receiver falling
+    behind for a while (delays growing, then draining) does not tilt.
+
+    ``tau_s``: memory of the rate fit, monotonic s; ``rise_s_per_s``: how
     fast the envelope may rise; ``jump_s``: a sample earlier than the envelope by more than
     this (monotonic s), or a device time going back by more than this, restarts the model;
     ``rate0``: the rate assumed until the samples span ``min_span_s`` of device time.
     """
 
     def __init__(self, name: str, *, tau_s: float = 30.0, rise_s_per_s: float = 1e-4,
-                 jump_s: float = 1.0, rate0: float = 1.0, min_span_s: float = 0.05) -> None:
+                 jump_s: float = 1.0, rate0: float = 1.0, min_span_s: float = 0.05,
+                 bin_s: float = 0.5) -> None:
         self.name = name
         self.tau_s = tau_s
+        self.bin_s = bin_s
+        self._n_bins = max(4, int(round(tau_s / bin_s)))
         self.rise_s_per_s = rise_s_per_s
         self.jump_s = jump_s
         self.min_span_s = min_span_s
@@ -79,6 +84,9 @@ class ClockModel:
         self._x_max = -math.inf
         self._y_last = 0.0
         self._xc = self._yc = 0.0
+        self._bins: deque = deque(maxlen=self._n_bins)   # fastest (x, y) of each closed bin
+        self._bin_start = 0.0
+        self._bin_best: tuple[float, float] | None = None
         if first is not None:
             self._x0, self._y0 = first
 
@@ -108,23 +116,47 @@ class ClockModel:
         if not self._n or restarted:
             self._start((t_dev_s, t_mono_s))
         x, y = t_dev_s - self._x0, t_mono_s - self._y0
-        dy = y - self._y_last if self._n else 0.0
-        lam = math.exp(-dy / self.tau_s) if dy > 0.0 else 1.0
-        self._w = lam * self._w + 1.0
-        dx = x - self._mx
-        self._mx += dx / self._w
-        self._my += (y - self._my) / self._w
-        self._cxx = lam * self._cxx + dx * (x - self._mx)
-        self._cxy = lam * self._cxy + dx * (y - self._my)
-        if self._cxx > self.min_span_s ** 2 * self._w / 12.0 and self._cxy > 0.0:
-            self.rate = self._cxy / self._cxx
-            self._rate_fitted = True
+        if len(self._bins) < 3:                 # early: least squares on every pair
+            dy = y - self._y_last if self._n else 0.0
+            lam = math.exp(-dy / self.tau_s) if dy > 0.0 else 1.0
+            self._w = lam * self._w + 1.0
+            dx = x - self._mx
+            self._mx += dx / self._w
+            self._my += (y - self._my) / self._w
+            self._cxx = lam * self._cxx + dx * (x - self._mx)
+            self._cxy = lam * self._cxy + dx * (y - self._my)
+            if self._cxx > self.min_span_s ** 2 * self._w / 12.0 and self._cxy > 0.0:
+                self.rate = self._cxy / self._cxx
+                self._rate_fitted = True
+        self._bin(x, y)
         self._y_last = max(self._y_last, y)
         if not self._n or y <= self._envelope(x):
             self._xc, self._yc = x, y
         self._x_max = max(self._x_max, x)
         self._n += 1
         return restarted
+
+    def _bin(self, x: float, y: float) -> None:
+        """Keep the fastest pair of the current bin; on closing a bin, refit the rate on
+        the bins' fastest pairs."""
+        best = self._bin_best
+        if best is None:
+            self._bin_start, self._bin_best = y, (x, y)
+            return
+        if y - self._bin_start >= self.bin_s:
+            self._bins.append(best)
+            self._bin_start, self._bin_best = y, (x, y)
+            if len(self._bins) >= 3:
+                n = len(self._bins)
+                mx = sum(p[0] for p in self._bins) / n
+                my = sum(p[1] for p in self._bins) / n
+                sxx = sum((p[0] - mx) ** 2 for p in self._bins)
+                sxy = sum((p[0] - mx) * (p[1] - my) for p in self._bins)
+                if sxx > 0.0 and sxy > 0.0:
+                    self.rate = sxy / sxx
+                    self._rate_fitted = True
+        elif y - self.rate * x < best[1] - self.rate * best[0]:
+            self._bin_best = (x, y)
 
     def observe_pair(self, t_dev_s: float, t_mono_s: float) -> None:
         """A two-way (TIMESYNC) pair: device time and the monotonic time it corresponds to.
@@ -326,18 +358,27 @@ class TimeAligner:
         self._seq += 1
         heapq.heappush(self._heap, (t, self._seq, sample))
 
-    def release(self) -> list[tuple[float, object]]:
-        """Samples due for the fusion core, (fusion time, sample) in non-decreasing time."""
+    def release(self, hold_aiding: bool = False) -> list[tuple[float, object]]:
+        """Samples due for the fusion core, (fusion time, sample) in non-decreasing time.
+
+        ``hold_aiding``: an aiding sample at the head of the queue waits (and everything
+        after it) unless it is overdue by ``aiding_defer_s``; the daemon releases aiding
+        samples right after an output instant, so that their (costly) measurement updates
+        run in the gap before the next output instead of delaying it."""
         heap = self._heap
         if not heap or self.t_head_s is None:
             return []
-        p = self.primary_clock
-        horizon = self.t_head_s - self.cfg.reorder_window_s / p.rate
+        rate = self.primary_clock.rate
+        horizon = self.t_head_s - self.cfg.reorder_window_s / rate
+        overdue = horizon - self.cfg.aiding_defer_s / rate
         out = []
         while heap and (heap[0][0] <= horizon or len(heap) > self.cfg.max_pending):
-            if heap[0][0] > horizon:
+            t, _, sample = heap[0]
+            if t > horizon:
                 self.counters["forced"] += 1
-            t, _, sample = heapq.heappop(heap)
+            elif hold_aiding and t > overdue and not isinstance(sample, ImuSample):
+                break
+            heapq.heappop(heap)
             out.append((t, sample))
         if out:
             self.t_core_s = out[-1][0]
@@ -448,8 +489,10 @@ class OutputPredictor:
             h -= 0.5 * (vd + vd1) * dt
             vn, ve, vd = vn1, ve1, vd1
         norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-        q = (q0 / norm, q1 / norm, q2 / norm, q3 / norm)
-        euler = tuple(float(x) for x in quat_to_euler(np.array(q)))
+        q0, q1, q2, q3 = q = (q0 / norm, q1 / norm, q2 / norm, q3 / norm)
+        euler = (math.atan2(2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2)),
+                 -math.asin(max(-1.0, min(1.0, 2.0 * (q1 * q3 - q0 * q2)))),
+                 math.atan2(2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q2 * q2 + q3 * q3)))
         return replace(sol, t_s=t_s, lat_rad=lat, lon_rad=lon, h_m=h, v_n_mps=(vn, ve, vd),
                        q_nb=q, euler_rad=euler, omega_b_radps=tuple(w_b))
 

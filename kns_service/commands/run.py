@@ -1,5 +1,6 @@
 """``kns run --config FILE``: the daemon (what systemd starts). SIGTERM and SIGINT shut it
-down cleanly: transports closed, recorder flushed, ``STOPPING=1`` to systemd, exit 0."""
+down cleanly: transports closed, recorder flushed, ``STOPPING=1`` to systemd, exit 0.
+Exit 2 for a configuration error (the key is named), 1 when an input cannot be opened."""
 from __future__ import annotations
 
 import asyncio
@@ -22,7 +23,7 @@ def configure_logging(cfg) -> None:
 
 
 def run(args) -> int:
-    from ..app import App
+    from ..app import App, StartupError
     from ..config import load_config
 
     cfg = load_config(args.config)
@@ -37,7 +38,11 @@ def run(args) -> int:
             loop.add_signal_handler(sig, app.request_stop, f"received {signal.Signals(sig).name}")
         await app.run()
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except StartupError as exc:
+        log.error("%s", exc)
+        return 1
     return 0
 
 
