@@ -40,7 +40,8 @@ class DopplerConfig:
 
 
 def doppler_prediction(nav, t_s):
-    """Predicted antenna velocity (B, 3) and the pieces of its Jacobian, at t - tau^."""
+    """Predicted antenna velocity (B, 3) and the pieces of its Jacobian at t - tau^:
+    (y_hat, M, v_b, v_n, C_ab, f_n, dy/dt, tau^, k^)."""
     tau = nav.est.extra["tau_rvs"][:, 0]
     gamma = nav.est.extra["gamma"]
     k = nav.est.extra["k_rvs"][:, 0]
@@ -56,12 +57,12 @@ def doppler_prediction(nav, t_s):
     v2, _, _, q2 = nav.history_at(t + dt, with_attitude=True)
     M2 = (1.0 + k)[:, None, None] * (C_ab @ np.swapaxes(quat_to_dcm(q2), -1, -2))
     dy_dt = (np.einsum("bij,bj->bi", M2, v2) - y_hat) / dt
-    return y_hat, M, v_b, C_ab, f_n, dy_dt, tau, k
+    return y_hat, M, v_b, v_n, C_ab, f_n, dy_dt, tau, k
 
 
 def doppler_measurement(nav, layout, t_s: float, vx_a_mps, vz_a_mps, cfg: DopplerConfig):
     """(innovation (B,2), H (B,2,n), R (B,2,2), speed_ok (B,)) of a Doppler sample."""
-    y_hat, M, v_b, C_ab, f_n, dy_dt, tau, k = doppler_prediction(nav, t_s)
+    y_hat, M, v_b, v_n, C_ab, f_n, dy_dt, tau, k = doppler_prediction(nav, t_s)
     y = np.stack([np.asarray(vx_a_mps, float), np.asarray(vz_a_mps, float)], axis=-1)
     z = y_hat[:, :2] - y
     B = nav.B
@@ -71,8 +72,7 @@ def doppler_measurement(nav, layout, t_s: float, vx_a_mps, vz_a_mps, cfg: Dopple
     elif "dv_h" in layout:
         H[:, :, layout["dv_h"]] = M[:, :2, :2]
     if "psi" in layout:
-        v_nav = nav.history_at(np.full(B, t_s) - tau)[0]
-        H[:, :, layout["psi"]] = (-(M @ skew(v_nav))
+        H[:, :, layout["psi"]] = (-(M @ skew(v_n))
                                   - tau[:, None, None] * (M @ skew(f_n)))[:, :2, :]
     if "gamma" in layout:
         H[:, :, layout["gamma"]] = -(1.0 + k)[:, None, None] * skew(v_b)[:, :2, :]

@@ -68,7 +68,7 @@ def test_doppler_attitude_H_matches_finite_differences(paper_gnss_trajectory):
 def _latency_term(f, t_s):
     from kns_service.aiding.rvs_velocity import doppler_prediction
     from kns_service.nav.attitude import skew
-    _, M, _, _, f_n, _, tau, _ = doppler_prediction(f, t_s)
+    _, M, _, _, _, f_n, _, tau, _ = doppler_prediction(f, t_s)
     return (-tau[:, None, None] * (M @ skew(f_n)))[0, :2, :]
 
 
