@@ -119,3 +119,16 @@ def load_toml(path) -> dict:
         raise ConfigError(f"{p}: TOML syntax error: {exc}") from exc
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+
+
+def shipped_or_path(name_or_path, directory, what: str) -> Path:
+    """The TOML file of a shipped name (``directory/NAME.toml``) or the given path; an
+    unknown name is a ConfigError listing the known ones."""
+    p = Path(name_or_path)
+    if p.suffix:
+        return p
+    p = Path(directory) / f"{name_or_path}.toml"
+    if not p.exists():
+        known = ", ".join(sorted(q.stem for q in Path(directory).glob("*.toml")))
+        raise ConfigError(f"unknown {what} {str(name_or_path)!r}; known: {known}")
+    return p

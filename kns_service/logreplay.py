@@ -34,7 +34,7 @@ import numpy as np
 from drivers.logs import LogData, ReferenceSeries
 from drivers.samples import GnssFix, ImuSample, RadarAltitude
 
-from .configschema import ConfigError, build, load_toml
+from .configschema import build, load_toml, shipped_or_path
 from .fusion import FusionConfig, FusionCore, NavSolution
 from .nav import earth
 from .nav.attitude import dcm_to_euler, euler_to_dcm, wrap_pi
@@ -54,12 +54,7 @@ def profile_names() -> list[str]:
 def load_fusion_config(path_or_profile: str | Path) -> FusionConfig:
     """A FusionConfig from a shipped profile name (``consumer-mems``) or a TOML file: a
     FusionConfig table at the top level, or under ``[fusion]`` (a daemon config)."""
-    p = Path(path_or_profile)
-    if not p.suffix:
-        p = PROFILE_DIR / f"{path_or_profile}.toml"
-        if not p.exists():
-            raise ConfigError(f"unknown IMU profile {str(path_or_profile)!r}; known: "
-                              + ", ".join(profile_names()))
+    p = shipped_or_path(path_or_profile, PROFILE_DIR, "IMU profile")
     data = load_toml(p)
     if isinstance(data.get("fusion"), dict):
         return build(FusionConfig, data["fusion"], "fusion")

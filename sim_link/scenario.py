@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from kns_service.configschema import ConfigError, build, load_toml, param
+from kns_service.configschema import build, load_toml, param, shipped_or_path
 
 from .sensors import GnssErrorConfig, ImuErrorConfig, RvsErrorConfig
 from .trajectory import TrajectoryConfig
@@ -76,10 +76,5 @@ def scenario_names() -> list[str]:
 
 def load_scenario(name_or_path: str) -> Scenario:
     """A scenario by shipped name (``paper-gnss``) or by TOML file path."""
-    p = Path(name_or_path)
-    if not p.suffix:
-        p = SCENARIO_DIR / f"{name_or_path}.toml"
-        if not p.exists():
-            raise ConfigError(f"unknown scenario {name_or_path!r}; known: "
-                              + ", ".join(scenario_names()))
+    p = shipped_or_path(name_or_path, SCENARIO_DIR, "scenario")
     return build(Scenario, load_toml(p))

@@ -36,16 +36,16 @@ class GnssControl:
     def handle(self, filt, ep: GnssEpoch) -> None:
         """Process one GNSS epoch."""
         valid = np.asarray(ep.valid, bool)
+        speed_gnss = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
         acquire = valid & ~self.acquired
         gap = ep.t_s - self.last_valid_s > self.cfg.gnss_gap_reset_s
         again = valid & self.acquired & ((self.consecutive_rejections >= self.reacquire_after)
                                          | gap)
         late_heading = (valid & self.acquired & ~again & self.heading_pending
-                        & self._moving(ep))
+                        & (speed_gnss >= HEADING_ALIGN_MIN_SPEED_MPS))
         # with the heading unknown the INS velocity has no direction: fuse only at rest
         v_ins = filt.ins.state.v_n_mps
-        speed = np.maximum(np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1]),
-                           np.hypot(v_ins[:, 0], v_ins[:, 1]))
+        speed = np.maximum(speed_gnss, np.hypot(v_ins[:, 0], v_ins[:, 1]))
         creeping = self.heading_pending & (speed > HEADING_PENDING_MAX_FUSE_SPEED_MPS)
         fuse = valid & self.acquired & ~again & ~late_heading & ~creeping
         if fuse.any():
@@ -55,10 +55,6 @@ class GnssControl:
         if reset.any():
             self._acquire(filt, ep, reset)
         self.last_valid_s = np.where(valid, ep.t_s, self.last_valid_s)
-
-    @staticmethod
-    def _moving(ep) -> np.ndarray:
-        return np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1]) >= HEADING_ALIGN_MIN_SPEED_MPS
 
     def _fuse(self, filt, ep, mask) -> None:
         cfg, L = self.cfg, filt.layout
