@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
+from .observability import doppler_crlb
+
 AXES = "x=north, y=up, z=east"
 PAPER_TABLE1 = {
     "pos_at_gnss_on_m": {"x": (-2.7, 165.5), "y": (3.8, 40.3), "z": (-8.0, 295.3)},
@@ -128,6 +130,7 @@ def rvs_table(res, scn, fcfg, runs, seed, wall_s):
     converge = {f"gamma_{ax}_below_2arcmin_s": _convergence_time(t, g_err[..., i], 2.0, 0.0)
                 for i, ax in enumerate(("x", "y", "z"))}
     converge["tau_rvs_below_0.02s_s"] = _convergence_time(t, tau_err, 0.02, 0.0)
+    crlb = doppler_crlb(scn, t_to_s=float(t[-1]))
     return {
         "scenario": scn.name, "config": fcfg.mode, "runs": runs, "seed": seed,
         "wall_s": round(wall_s, 2), "axes": AXES,
@@ -141,6 +144,11 @@ def rvs_table(res, scn, fcfg, runs, seed, wall_s):
                   for r, v in PAPER_TABLE2.items()},
         "estimates": estimates,
         "convergence": converge,
+        # the best any unbiased estimator can do with this Doppler on this flight, even
+        # knowing the INS velocity and attitude exactly (sim_link/observability.py)
+        "cramer_rao_bound": {"gamma_arcmin": {ax: crlb[f"gamma_{ax[-1]}"]
+                                              for ax in ("roll_x", "pitch_y", "yaw_z")},
+                             "tau_rvs_s": crlb["tau_rvs"], "k_rvs": crlb["k_rvs"]},
         "gate_rejections_per_run": float(np.mean(res.gate_rejected)),
         "gnss_resets_per_run": float(np.mean(res.gnss_resets)),
     }
@@ -172,6 +180,11 @@ def table_markdown(tables: list[dict]) -> str:
             else:
                 lines.append(f"\n{name}: " + ", ".join(
                     f"{ax} mean {v['mean']:.2f} SKO {v['std']:.2f}" for ax, v in e.items()))
+        if "cramer_rao_bound" in tab:
+            b = tab["cramer_rao_bound"]
+            lines.append("Cramér-Rao bound (1σ, INS known exactly): gamma " + ", ".join(
+                f"{ax} {v:.2f}" for ax, v in b["gamma_arcmin"].items())
+                + f" arcmin; tau_rvs {b['tau_rvs_s']:.4f} s")
         for name, v in tab.get("convergence", {}).items():
             lines.append(f"convergence {name}: {v if v is None else round(v, 1)}")
         for k, c in tab.get("consistency_nees", {}).items():

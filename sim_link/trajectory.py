@@ -98,13 +98,19 @@ class TrajectoryConfig:
     heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg")
     speed_mps: float = param(0.0, min=0.0, max=400.0, unit="m/s")
     aoa_deg: float = param(0.0, min=-10.0, max=20.0, unit="deg",
-                           doc="constant angle of attack: pitch = flight-path angle + aoa")
+                           doc="angle of attack (pitch = flight-path angle + aoa); with "
+                               "aoa_ref_speed_mps, its value in level flight at that speed")
+    aoa_ref_speed_mps: float | None = param(
+        None, min=1.0, max=400.0, unit="m/s",
+        doc="lift-balance angle of attack: aoa scales with the load factor and as "
+            "(V_ref^2 + c^2) / (V^2 + c^2), c = V_ref / 2; default: constant aoa")
     duration_s: float = param(600.0, min=1.0, unit="s", doc="padded with cruise")
     segment: tuple[Segment, ...] = param(default_factory=tuple)
 
     def build(self) -> "Trajectory":
         return Trajectory(self.segment, self.lat_deg, self.lon_deg, self.h_m,
-                          self.heading_deg, self.speed_mps, self.aoa_deg, self.duration_s)
+                          self.heading_deg, self.speed_mps, self.aoa_deg, self.duration_s,
+                          self.aoa_ref_speed_mps)
 
 
 @dataclass(frozen=True)
@@ -132,11 +138,12 @@ class Trajectory:
 
     def __init__(self, segments, lat_deg: float, lon_deg: float, h_m: float,
                  heading_deg: float, speed_mps: float = 0.0, aoa_deg: float = 0.0,
-                 duration_s: float | None = None):
+                 duration_s: float | None = None, aoa_ref_speed_mps: float | None = None):
         self.lat0_rad = np.radians(lat_deg)
         self.lon0_rad = np.radians(lon_deg)
         self.h0_m = float(h_m)
         self.aoa_rad = np.radians(aoa_deg)
+        self.aoa_ref_speed_mps = aoa_ref_speed_mps
         self.speed = SmoothChannel(speed_mps)
         self.turn_rate = SmoothChannel(0.0)
         self.gamma = SmoothChannel(0.0)
@@ -196,9 +203,23 @@ class Trajectory:
         u = V * r * cg / G0_MPS2
         du = (dV * r * cg + V * dr * cg - V * r * sg * dg) / G0_MPS2
         roll, droll = np.arctan(u), du / (1.0 + u * u)
-        euler = np.stack([roll, g + self.aoa_rad, psi], axis=-1)
-        euler_rate = np.stack([droll, dg, r], axis=-1)
+        aoa, daoa = self._aoa(V, dV, g, dg, u, du)
+        euler = np.stack([roll, g + aoa, psi], axis=-1)
+        euler_rate = np.stack([droll, dg + daoa, r], axis=-1)
         return v_n, a_n, euler, euler_rate
+
+    def _aoa(self, V, dV, g, dg, u, du):
+        """Angle of attack (rad) and its rate (rad/s). Lift balance: the lift coefficient,
+        hence aoa, goes with the load factor n = cos(gamma) / cos(roll) = cos(gamma)
+        sqrt(1 + u^2) over the dynamic pressure ~ V^2 (softened by c^2 at low speed)."""
+        if self.aoa_ref_speed_mps is None:
+            return np.full_like(V, self.aoa_rad), np.zeros_like(V)
+        c2 = 0.25 * self.aoa_ref_speed_mps**2
+        num = self.aoa_ref_speed_mps**2 + c2
+        root = np.sqrt(1.0 + u * u)
+        n, dn = np.cos(g) * root, -np.sin(g) * dg * root + np.cos(g) * u * du / root
+        s, ds = num / (V * V + c2), -2.0 * num * V * dV / (V * V + c2) ** 2
+        return self.aoa_rad * n * s, self.aoa_rad * (dn * s + n * ds)
 
     def _integrate_position(self, step_s: float = 0.05) -> None:
         """Geodetic position on a grid by classical RK4 (velocity is analytic, so the

@@ -74,3 +74,40 @@ def test_misalignment_observability_straight_versus_turns():
     assert np.all(np.abs(err_s[:, 2]) < 4 * sig_s[2])
     for sig in (sig_t, sig_s):
         assert sig[0] > 15.0 and sig[1] > 15.0              # roll/pitch: not observed
+
+
+def test_cramer_rao_bound_of_the_misalignment():
+    """The bound of sim_link/observability.py on paper-rvs: yaw misalignment and latency
+    are well determined; roll and pitch stay near their 30' prior with a constant angle of
+    attack, and the bound falls once the angle of attack varies with speed and load."""
+    from sim_link.observability import doppler_crlb
+    scn = load_scenario("paper-rvs")
+    b = doppler_crlb(scn)
+    assert b["gamma_z"] < 2.0 and b["tau_rvs"] < 0.01
+    assert b["gamma_x"] > 25.0 and b["gamma_y"] > 25.0          # prior: 30'
+    lift = replace(scn, trajectory=replace(scn.trajectory, aoa_ref_speed_mps=60.0))
+    b_lift = doppler_crlb(lift)
+    assert b_lift["gamma_x"] < 0.8 * b["gamma_x"] and b_lift["gamma_y"] < 0.8 * b["gamma_y"]
+    assert b_lift["gamma_x"] > 2.0                               # still far from 2'
+    # the bound only adds information: a shorter window is never better
+    short = doppler_crlb(scn, t_to_s=600.0)
+    assert all(short[k] >= b[k] - 1e-9 for k in b)
+
+
+def test_lift_balance_angle_of_attack_is_consistent_with_its_rate():
+    """aoa_ref_speed_mps: aoa grows at low speed and in turns; the analytic pitch rate
+    matches a finite difference of the pitch angle."""
+    scn = load_scenario("paper-rvs")
+    tr = replace(scn.trajectory, aoa_ref_speed_mps=60.0).build()
+    t = np.arange(25.0, 1190.0, 0.37)
+    _, _, euler, rate = tr._kinematics(t)
+    _, _, e2, _ = tr._kinematics(t + 1e-5)
+    _, _, e1, _ = tr._kinematics(t - 1e-5)
+    np.testing.assert_allclose(rate[:, 1], (e2[:, 1] - e1[:, 1]) / 2e-5, atol=1e-7)
+    v_n = tr.state_at(t).v_n_mps
+    aoa = euler[:, 1] + np.arcsin(v_n[:, 2] / np.linalg.norm(v_n, axis=-1))
+    speed = np.linalg.norm(v_n, axis=-1)
+    fast = np.degrees(aoa[speed > 74.9])
+    assert np.degrees(aoa[speed < 50].min()) > 2.5
+    assert abs(fast.min() - 2.0 * 4500.0 / (75.0**2 + 900.0)) < 0.05   # level at 75 m/s
+    assert fast.max() > 1.15 * fast.min()                              # load factor in turns
