@@ -4,11 +4,16 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def _filter_configs(name: str, with_rvs: bool):
+def filter_configs(name: str, scn, belief: str = "datasheet"):
+    """The bench's filter configurations: ``full`` (by default with its sensor beliefs
+    taken from the scenario's IMU datasheet) and ``paper``."""
     from dataclasses import replace
 
     from ..nav.filter import FilterConfig
+    with_rvs = scn.timeline.rvs_on_s is not None
     full = replace(FilterConfig(), rvs_states=with_rvs)
+    if belief == "datasheet":
+        full = replace(full, model=scn.imu.datasheet_belief(full.model))
     paper = replace(FilterConfig.paper(), rvs_states=with_rvs)
     return {"full": [full], "paper": [paper], "both": [full, paper]}[name]
 
@@ -21,7 +26,7 @@ def run_bench(args) -> int:
     scn = load_scenario(args.scenario)
     tables, results = [], []
     with_rvs = scn.timeline.rvs_on_s is not None
-    for fcfg in _filter_configs(args.config, with_rvs):
+    for fcfg in filter_configs(args.config, scn, args.belief):
         res, wall = run_montecarlo(scn, fcfg, args.runs, seed=args.seed, workers=args.workers,
                                    show_progress=not args.quiet)
         make_table = rvs_table if with_rvs else gnss_table
@@ -38,6 +43,9 @@ def register(sub) -> None:
     p.add_argument("--scenario", required=True, help="scenario name or TOML path")
     p.add_argument("--runs", type=int, default=880)
     p.add_argument("--config", choices=("paper", "full", "both"), default="both")
+    p.add_argument("--belief", choices=("datasheet", "default"), default="datasheet",
+                   help="full filter's sensor belief: from the scenario's IMU datasheet, "
+                        "or the FilterConfig defaults")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", type=Path, required=True)

@@ -30,10 +30,18 @@ class ErrorModelConfig:
 
     vrw_mps_per_sqrt_s: float = param(5e-4, min=0.0, unit="m/s/sqrt(s)", doc="accel white noise")
     arw_rad_per_sqrt_s: float = param(3e-6, min=0.0, unit="rad/sqrt(s)", doc="gyro white noise")
-    gyro_bias_sigma_radps: float = param(5e-7, min=0.0, unit="rad/s")
+    gyro_bias_sigma_radps: float = param(5e-7, min=0.0, unit="rad/s",
+                                         doc="initial uncertainty (turn-on bias)")
     gyro_bias_tau_s: float = param(3600.0, min=1.0, unit="s")
-    accel_bias_sigma_mps2: float = param(3e-3, min=0.0, unit="m/s^2")
+    gyro_bias_drift_sigma_radps: float | None = param(
+        None, min=0.0, unit="rad/s", doc="in-run drift (first-order Markov, gyro_bias_tau_s); "
+                                         "default: gyro_bias_sigma_radps")
+    accel_bias_sigma_mps2: float = param(3e-3, min=0.0, unit="m/s^2",
+                                         doc="initial uncertainty (turn-on bias)")
     accel_bias_tau_s: float = param(3600.0, min=1.0, unit="s")
+    accel_bias_drift_sigma_mps2: float | None = param(
+        None, min=0.0, unit="m/s^2", doc="in-run drift (first-order Markov, accel_bias_tau_s); "
+                                         "default: accel_bias_sigma_mps2")
     gyro_rate_psd_s: float = param(5e-8, min=0.0, unit="rad^2/s per (rad/s)^2",
                                    doc="attitude noise per squared body rate: unmodelled "
                                        "gyro scale-factor and misalignment errors in turns")
@@ -133,8 +141,12 @@ def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):
     else:
         put("dv", cfg.vrw_mps_per_sqrt_s**2)
         put("psi", cfg.arw_rad_per_sqrt_s**2)
-    put("bg", 2.0 * cfg.gyro_bias_sigma_radps**2 / cfg.gyro_bias_tau_s)
-    put("ba", 2.0 * cfg.accel_bias_sigma_mps2**2 / cfg.accel_bias_tau_s)
+    drift_g = (cfg.gyro_bias_sigma_radps if cfg.gyro_bias_drift_sigma_radps is None
+               else cfg.gyro_bias_drift_sigma_radps)
+    drift_a = (cfg.accel_bias_sigma_mps2 if cfg.accel_bias_drift_sigma_mps2 is None
+               else cfg.accel_bias_drift_sigma_mps2)
+    put("bg", 2.0 * drift_g**2 / cfg.gyro_bias_tau_s)
+    put("ba", 2.0 * drift_a**2 / cfg.accel_bias_tau_s)
     put("tau_gnss", cfg.tau_gnss_psd_s2ps)
     put("gamma", cfg.gamma_psd_rad2ps)
     put("tau_rvs", cfg.tau_rvs_psd_s2ps)

@@ -29,10 +29,13 @@ They are placeholders to be calibrated from config against the paper's Table 1.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.signal import lfilter
+
+from kns_service.nav.error_model import ErrorModelConfig
 
 from .common import (ARCSEC_RAD, DPH_PSH_RADPS_PSS, DPH_RADPS, DPSH_RADPSS, MG_MPS2,
                      MG_PSH_MPS2_PSS, MPS_PSH_MPS_PSS, PPM, check_non_negative)
@@ -63,6 +66,27 @@ class ImuErrorConfig:
         check_non_negative(self, [f for f in self.__dataclass_fields__])
         if self.gyro_drift_tau_s <= 0.0 or self.accel_drift_tau_s <= 0.0:
             raise ValueError("drift correlation times must be > 0")
+
+    def datasheet_belief(self, model: ErrorModelConfig) -> ErrorModelConfig:
+        """The filter's sensor belief taken from this datasheet, as an integrator tunes a
+        filter for a known IMU: noise densities, turn-on bias (plus the in-run drift) as
+        the initial uncertainty, in-run drift with its correlation time, scale factors.
+        Everything else in ``model`` is kept (the in-run random walks, zero in the shipped
+        scenarios, are not mapped)."""
+        return replace(
+            model,
+            vrw_mps_per_sqrt_s=self.accel_vrw_mps_per_sqrth * MPS_PSH_MPS_PSS,
+            arw_rad_per_sqrt_s=self.gyro_arw_dpsh * DPSH_RADPSS,
+            gyro_bias_sigma_radps=math.hypot(self.gyro_bias_dph,
+                                             self.gyro_drift_sigma_dph) * DPH_RADPS,
+            gyro_bias_drift_sigma_radps=self.gyro_drift_sigma_dph * DPH_RADPS,
+            gyro_bias_tau_s=self.gyro_drift_tau_s,
+            accel_bias_sigma_mps2=math.hypot(self.accel_bias_mg,
+                                             self.accel_drift_sigma_mg) * MG_MPS2,
+            accel_bias_drift_sigma_mps2=self.accel_drift_sigma_mg * MG_MPS2,
+            accel_bias_tau_s=self.accel_drift_tau_s,
+            gyro_scale_sigma=self.gyro_scale_ppm * PPM,
+            accel_scale_sigma=self.accel_scale_ppm * PPM)
 
 
 class TriadErrors:

@@ -394,3 +394,25 @@ def test_rvs_terrain_object(traj):
                                atol=1e-9)
     assert np.ptp(st.h_m - out.height_m[:, 0]) > 20.0              # the terrain is not flat
     assert FlatTerrain(12.0).elevation_m(np.zeros(4), np.zeros(4)).tolist() == [12.0] * 4
+
+
+def test_datasheet_belief_converts_units_and_separates_drift():
+    """The bench tells the filter the scenario's IMU datasheet: deg/h, deg/sqrt(h), mg, ppm
+    to SI; the turn-on bias and the drift together as the initial uncertainty, the drift
+    alone as the process noise."""
+    import math
+
+    from kns_service.nav.error_model import ErrorModelConfig, noise_psd
+    from kns_service.nav.state_layout import StateLayout
+    from sim_link.sensors import ImuErrorConfig
+    imu = ImuErrorConfig(gyro_bias_dph=0.05, gyro_drift_sigma_dph=0.01, gyro_drift_tau_s=600.0,
+                         gyro_arw_dpsh=0.005, accel_bias_mg=0.2, accel_drift_sigma_mg=0.05,
+                         accel_drift_tau_s=600.0, accel_vrw_mps_per_sqrth=0.03)
+    m = imu.datasheet_belief(ErrorModelConfig())
+    assert math.isclose(m.arw_rad_per_sqrt_s, math.radians(0.005) / 60.0)
+    assert math.isclose(m.vrw_mps_per_sqrt_s, 0.03 / 60.0)
+    assert math.isclose(m.gyro_bias_sigma_radps, math.radians(math.hypot(0.05, 0.01)) / 3600.0)
+    assert math.isclose(m.accel_bias_drift_sigma_mps2, 0.05e-3 * 9.80665)
+    q = noise_psd(StateLayout(("dr", "dv", "psi", "bg", "ba")), m)
+    assert math.isclose(q[12], 2.0 * (0.05e-3 * 9.80665) ** 2 / 600.0)   # drift, not turn-on
+    assert m.gnss_vel_sys_sigma_mps == ErrorModelConfig().gnss_vel_sys_sigma_mps
