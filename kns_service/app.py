@@ -12,7 +12,9 @@ Two layers:
   live solutions bit for bit.
 - :class:`App` -- the asyncio shell: transports (UDP datagrams stamped with the kernel's
   receive time), one reader task per input (the fusion loop: each chunk is recorded, then
-  processed inline), HEARTBEAT and TIMESYNC timers, the health task (systemd STATUS and
+  processed inline), HEARTBEAT and TIMESYNC timers, the autopilot link
+  (:class:`~kns_service.autopilot.AutopilotLink`: stream requests, rate checks, reboots,
+  origin; fed by the flight-controller link's messages, polled every 0.1 s), the health task (systemd STATUS and
   watchdog, health log, source loss, recorder flush), a warm-up of the fusion core before
   READY, and a clean shutdown on request (SIGTERM/SIGINT in ``kns run``).
 
@@ -48,6 +50,7 @@ from drivers.samples import TimeSync
 from drivers.transports import TransportClosed, UdpTransport, transport_for_url
 from drivers.validation import Limits
 
+from .autopilot import AutopilotLink, stream_plan
 from .config import DaemonConfig, InputConfig
 from .fusion import FusionCore
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
@@ -58,6 +61,9 @@ log = logging.getLogger(__name__)
 
 UDP_RCVBUF_BYTES = 4 << 20
 SIOCGSTAMPNS = 0x8907            # linux: kernel receive time of the last datagram read
+AUTOPILOT_POLL_S = 0.1
+NOTICE_LOG_LEVEL = {"error": logging.ERROR, "critical": logging.CRITICAL,
+                    "warning": logging.WARNING}
 
 
 class KernelReceiveClock:
@@ -369,6 +375,7 @@ class App:
         self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
                                     on_event=self._on_event, clock=self.clock,
                                     wall_clock=self.wall_clock)
+        self.autopilot = self._autopilot_link()
         self._rx_clocks: dict[str, KernelReceiveClock] = {}
         self.transports = {}
         for i in self.cfg.inputs:
@@ -385,6 +392,34 @@ class App:
         self._stop: asyncio.Event | None = None
         self._stop_reason = ""
         self._stalled = False
+
+    def _autopilot_link(self) -> AutopilotLink | None:
+        """The autopilot link on the output link, observing that link's messages."""
+        cfg = self.cfg
+        if not cfg.output_link:
+            return None
+        ap = cfg.autopilot
+        plan = stream_plan(ap, cfg.input(cfg.output_link).fused_kinds, cfg.fusion.imu_rate_hz,
+                           cfg.timing.timesync)
+        link = AutopilotLink(ap, plan, self.pipeline.output,
+                             origin_wanted=ap.origin_wanted(cfg.output.gps_input_rate_hz),
+                             geoid_undulation_m=cfg.output.geoid_undulation_m,
+                             on_notice=self._autopilot_notice)
+        self.pipeline.links[cfg.output_link].codec.observer = self._on_fc_message
+        return link
+
+    def _on_fc_message(self, msg, t_rx_s: float) -> None:
+        try:
+            self.autopilot.on_message(msg, t_rx_s)
+        except Exception as exc:                       # a malformed message: counted, never fatal
+            self.autopilot.counters.bad_messages += 1
+            log.debug("autopilot link: %s %s: %s", msg.get_type(), type(exc).__name__, exc)
+
+    def _autopilot_notice(self, severity: str, text: str) -> None:
+        now = self.clock()
+        log.log(NOTICE_LOG_LEVEL.get(severity, logging.INFO), "%s", text)
+        self.pipeline.statustext(text, severity, now)
+        self._on_event(now, "autopilot", text)
 
     # --- sinks ---------------------------------------------------------------------------
     def _send(self, link: str | None, frame: bytes, t_s: float) -> None:
@@ -442,6 +477,11 @@ class App:
                      self.cfg.output.odometry_frame, self.cfg.output.estimator_type,
                      self.cfg.output.global_position_rate_hz, self.cfg.output.gps_input_rate_hz,
                      self.cfg.output.estimator_status_rate_hz)
+            if self.autopilot is not None:
+                log.info("autopilot profile %s: asking %s; origin %s", self.cfg.autopilot.profile,
+                         ", ".join(f"{st.spec.name} {st.spec.rate_hz:g} Hz"
+                                   for st in self.autopilot.streams) or "no streams",
+                         "sent once valid" if self.autopilot.origin_wanted else "not sent")
             self._warm_up()
             # everything loaded so far (modules, dialects, the core) is never garbage: keep
             # it out of the collector's full passes, which would otherwise stall the loop
@@ -457,6 +497,7 @@ class App:
                         tg.create_task(self._heartbeat_loop(), name="heartbeat")
                         if self.cfg.timing.timesync:
                             tg.create_task(self._timesync_loop(), name="timesync")
+                        tg.create_task(self._autopilot_loop(), name="autopilot")
                     tg.create_task(self._health_loop(), name="health")
                     tg.create_task(self._stopper(), name="stopper")
             except* _Stop:
@@ -531,6 +572,7 @@ class App:
             "write_errors": self.recorder.write_errors}
         s["sd_notify"] = {"sent": self.notify.sent, "errors": self.notify.errors}
         s["kernel_rx_stamp_fallbacks"] = {n: c.fallbacks for n, c in self._rx_clocks.items()}
+        s["autopilot"] = None if self.autopilot is None else self.autopilot.stats()
         return s
 
     # --- tasks ---------------------------------------------------------------------------
@@ -561,6 +603,14 @@ class App:
             frame = self.pipeline.output.timesync(0, int(self.clock() * 1e9))
             self._send(self.cfg.output_link, frame, self.clock())
             await asyncio.sleep(self.cfg.timing.timesync_period_s)
+
+    async def _autopilot_loop(self) -> None:
+        out = self.pipeline.output
+        while True:
+            origin = out.origin if out.ever_valid else None
+            for frame in self.autopilot.poll(self.clock(), origin):
+                self._send(self.cfg.output_link, frame, self.clock())
+            await asyncio.sleep(AUTOPILOT_POLL_S)
 
     def _pending_input(self, now_s: float) -> str | None:
         """A link whose received chunks wait unprocessed longer than the stall limit."""
@@ -611,10 +661,11 @@ class App:
                 rx = {n: tr.stats.rx_dropped for n, tr in self.transports.items()
                       if tr.stats.rx_dropped}
                 log.info("health: %s | rates %s | rejected %s | timing %s | latency %s | "
-                         "dropped rx %s tx %s", p.status_line(),
+                         "dropped rx %s tx %s | autopilot %s", p.status_line(),
                          format_rates(self.health_log.rates()),
                          format_rejections(self.health_log.period_rejections), a or "ok",
-                         p.latency_summary(), rx or 0, tx or 0)
+                         p.latency_summary(), rx or 0, tx or 0,
+                         self.autopilot.summary() if self.autopilot else "none")
             if self.recorder is not None and flush.due(now):
                 self.recorder.flush()
 

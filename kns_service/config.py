@@ -7,6 +7,8 @@ Layout of the file (every key, its type, default, range and unit: ``docs/config.
     [fusion]      kns_service.fusion.FusionConfig (filter, modes, alignment, terrain, ...)
     [timing]      clock alignment, reorder window, TIMESYNC
     [output]      MAVLink outputs to the autopilot
+    [autopilot]   its profile (checks and defaults for [output]), the streams asked of it,
+                  the origin (kns_service.autopilot)
     [health]      health log, systemd status and watchdog, source timeouts
     [recorder]    raw input/output recording for ``kns replay``
     [logging]     log level and format
@@ -25,6 +27,7 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
+from .autopilot import AutopilotConfig, apply_profile
 from .configschema import ConfigError, build, load_toml, param
 from .fusion import FusionConfig
 
@@ -192,6 +195,10 @@ class OutputConfig:
     angular_rate_sigma_radps: float = param(0.005, min=0.0, max=1.0, unit="rad/s",
                                             doc="1-sigma of the reported body rates")
     global_position_rate_hz: float = param(10.0, min=0.0, max=100.0, unit="Hz")
+    max_sigma_h_m: float = param(0.0, min=0.0, max=1e6, unit="m",
+                                 doc="the position streams go quiet while the horizontal "
+                                     "1-sigma exceeds this (ArduPilot ignores covariances); "
+                                     "0 = no limit")
     gps_input_rate_hz: float = param(0.0, min=0.0, max=20.0, unit="Hz",
                                      doc="GPS_INPUT for ArduPilot GPS1_TYPE=14; 0 = off")
     gps_input_id: int = param(0, min=0, max=255)
@@ -258,6 +265,7 @@ class _ConfigFile:
     fusion: FusionConfig = param(default_factory=FusionConfig)
     timing: TimingConfig = param(default_factory=TimingConfig)
     output: OutputConfig = param(default_factory=OutputConfig)
+    autopilot: AutopilotConfig = param(default_factory=AutopilotConfig)
     health: HealthConfig = param(default_factory=HealthConfig)
     recorder: RecorderConfig = param(default_factory=RecorderConfig)
     logging: LoggingConfig = param(default_factory=LoggingConfig)
@@ -271,6 +279,7 @@ class DaemonConfig:
     fusion: FusionConfig = FusionConfig()
     timing: TimingConfig = TimingConfig()
     output: OutputConfig = OutputConfig()
+    autopilot: AutopilotConfig = AutopilotConfig()
     health: HealthConfig = HealthConfig()
     recorder: RecorderConfig = RecorderConfig()
     logging: LoggingConfig = LoggingConfig()
@@ -354,8 +363,11 @@ def parse_config(data: dict, *, text: str = "", source: str = "") -> DaemonConfi
         raise ConfigError("config: expected a TOML table")
     f = build(_ConfigFile, data)
     _cross_check(f)
-    return DaemonConfig(inputs=f.input, fusion=f.fusion, timing=f.timing, output=f.output,
-                        health=f.health, recorder=f.recorder, logging=f.logging,
+    explicit = set(data.get("output", {}))
+    output = apply_profile(f.autopilot, f.output, explicit)
+    return DaemonConfig(inputs=f.input, fusion=f.fusion, timing=f.timing, output=output,
+                        autopilot=f.autopilot, health=f.health, recorder=f.recorder,
+                        logging=f.logging,
                         toml_text=text, source=source)
 
 

@@ -23,6 +23,8 @@ from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
 
 EARTH_G_MPS2 = 9.80665
+TEST_RATIO_MAX_AGE_S = 5.0        # fusion-timeline s: an older test ratio is not reported
+_NO_RATIOS = (float("nan"),) * 4
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,11 @@ class FusionConfig:
 @dataclass(frozen=True)
 class NavSolution:
     """The navigation solution at ``t_s`` (fusion timeline). Covariances in NED (m^2,
-    (m/s)^2) and of psi_n (rad^2); NaN where the state does not estimate them."""
+    (m/s)^2) and of psi_n (rad^2); NaN where the state does not estimate them.
+    ``test_ratios``: the latest innovation test ratios (NIS / gate threshold; > 1 means
+    rejected) of (velocity: GNSS or Doppler, horizontal position: GNSS, vertical position:
+    GNSS (the same 3-D update), height above ground: radar), each NaN when that update has
+    not run in the last ``TEST_RATIO_MAX_AGE_S``."""
 
     t_s: float
     mode: str
@@ -91,6 +97,7 @@ class NavSolution:
     reset_counter: int
     quality: int
     tau_gnss_s: float
+    test_ratios: tuple[float, float, float, float] = _NO_RATIOS
 
 
 def quality_from_sigma(sigma_h_m: float) -> int:
@@ -289,4 +296,17 @@ class FusionCore:
             omega_b_radps=tuple(map(float, self._last_omega_b)),
             cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=cov("psi"),
             reset_counter=self.reset_counter, quality=quality_from_sigma(sigma_h),
-            tau_gnss_s=float(f.est.tau_gnss_s[0]))
+            tau_gnss_s=float(f.est.tau_gnss_s[0]), test_ratios=self._test_ratios())
+
+    def _test_ratios(self) -> tuple[float, float, float, float]:
+        """(velocity, horizontal position, vertical position, height above ground) test
+        ratios of realization 0 (see NavSolution)."""
+        f = self.filter
+        ratios = f.test_ratios
+
+        def latest(*names: str) -> float:
+            fresh = [ratios[n] for n in names
+                     if n in ratios and f.t_s - ratios[n][1] <= TEST_RATIO_MAX_AGE_S]
+            return float(max(fresh, key=lambda r: r[1])[0][0]) if fresh else float("nan")
+        pos = latest("gnss_pos")
+        return (latest("gnss_vel", "doppler"), pos, pos, latest("radar_alt"))

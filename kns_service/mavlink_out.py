@@ -12,7 +12,7 @@ IMU's arrivals so that every output carries the state predicted to the newest IM
   triangle of the 6x6 matrix (first element NaN when the filter does not estimate the
   block); ``reset_counter`` = the core's counter + one per resumption after a quiet
   spell, mod 256; ``quality`` 0-100; ``estimator_type`` as configured. Not sent while the
-  solution is invalid.
+  solution is invalid or (``max_sigma_h_m``) too uncertain.
 - ``GLOBAL_POSITION_INT`` (lat/lon degE7, alt mm MSL, relative_alt mm above the origin,
   velocity cm/s NED, heading cdeg), not sent while invalid.
 - ``GPS_INPUT`` (optional, ArduPilot ``GPS1_TYPE=14``) with accuracies from the
@@ -246,8 +246,9 @@ class MavlinkOutput:
 
     def frames(self, sol, names: list[str], time_usec: int) -> list[bytes]:
         """Frames of the streams ``names`` for solution ``sol`` stamped ``time_usec``.
-        Position streams stay quiet while ``sol`` is invalid."""
-        if not sol.valid:
+        Position streams stay quiet while ``sol`` is invalid or its horizontal 1-sigma
+        exceeds ``max_sigma_h_m``."""
+        if not self.usable(sol):
             if "ODOMETRY" in names:
                 self.counters.suppressed_invalid += 1
                 if not self._quiet and self.ever_valid:
@@ -261,6 +262,12 @@ class MavlinkOutput:
         if self.origin is None:
             self.origin = (sol.lat_rad, sol.lon_rad, sol.h_m)
         return [self.pack(self._builders[n](sol, time_usec)) for n in names]
+
+    def usable(self, sol) -> bool:
+        """Whether ``sol`` may be sent: valid, and (with a limit) its horizontal 1-sigma
+        within ``max_sigma_h_m`` (m)."""
+        limit = self.cfg.max_sigma_h_m
+        return sol.valid and not (limit > 0.0 and not sigma_h_v(sol)[0] <= limit)
 
     def reset_counter(self, sol) -> int:
         """ODOMETRY reset_counter for ``sol``: the core's resets plus our resumptions."""
@@ -322,7 +329,8 @@ class MavlinkOutput:
 
     def estimator_status(self, sol, time_usec: int):
         """ESTIMATOR_STATUS of ``sol``: flags from the mode, accuracies from the covariance
-        (test ratios are not reported by the core yet: 0)."""
+        (m), the core's latest innovation test ratios (vel, pos_horiz, pos_vert, hagl; 0
+        when that update has not run lately); mag_ratio and tas_ratio 0 (not measured)."""
         m = mavlink
         flags = (m.ESTIMATOR_ATTITUDE | m.ESTIMATOR_VELOCITY_HORIZ | m.ESTIMATOR_VELOCITY_VERT
                  | m.ESTIMATOR_POS_HORIZ_REL | m.ESTIMATOR_PRED_POS_HORIZ_REL)
@@ -331,8 +339,9 @@ class MavlinkOutput:
         elif sol.mode == "rvs":
             flags |= m.ESTIMATOR_POS_VERT_AGL
         sig_h, sig_v = sigma_h_v(sol)
+        vel, pos_h, pos_v, hagl = (r if math.isfinite(r) else 0.0 for r in sol.test_ratios)
         return self.mav.estimator_status_encode(
-            time_usec, flags, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            time_usec, flags, vel, pos_h, pos_v, 0.0, hagl, 0.0,
             sig_h if math.isfinite(sig_h) else 0.0, sig_v if math.isfinite(sig_v) else 0.0)
 
     # --- link-level messages -------------------------------------------------------------

@@ -107,7 +107,8 @@ class MavlinkCodec:
 
     Framing-level counts go to ``source``; sample-level ones to the sample's source
     ``"<source>/<MESSAGE>[:<instance id>]"``. Sequence gaps per (system, component)
-    count ``lost_frames`` on ``source``.
+    count ``lost_frames`` on ``source``. ``observer(msg, t_rx_s)``, when given, sees every
+    admitted message (samples or not: HEARTBEAT, COMMAND_ACK, ...) before it is decoded.
     """
 
     def __init__(
@@ -117,6 +118,7 @@ class MavlinkCodec:
         config: MavlinkConfig = MavlinkConfig(),
         limits: Limits = Limits(),
         counters: Counters | None = None,
+        observer: Callable[[mavlink.MAVLink_message, float], None] | None = None,
     ) -> None:
         if config.require_signing and config.signing_key is None:
             raise ValueError("require_signing needs a signing_key")
@@ -124,6 +126,7 @@ class MavlinkCodec:
         self.config = config
         self.limits = limits
         self.counters = counters if counters is not None else Counters()
+        self.observer = observer
         self._deframer = _MavlinkDeframer(source, self.counters, mavlink.MAVLink(None), config.signing_key)
         self._seq: dict[tuple[int, int], int] = {}
         self._signature_ts: dict[tuple[int, int, int], int] = {}
@@ -150,8 +153,11 @@ class MavlinkCodec:
     def feed(self, data: bytes, t_rx_s: float) -> list[Sample]:
         """Samples decoded from ``data`` received at ``t_rx_s`` (monotonic s)."""
         out: list[Sample] = []
+        observer = self.observer
         for msg in self._deframer.push(data):
             if self._admissible(msg):
+                if observer is not None:
+                    observer(msg, t_rx_s)
                 handler = self._handlers.get(msg.get_type())
                 if handler is None:
                     self.counters.reject(self.source, Reason.IGNORED)

@@ -111,6 +111,9 @@ class UpdateStatus:
     rejected_gate: np.ndarray    # (B,) bool
 
 
+REFERENCE_GATE_PROBABILITY = 0.9999    # test ratios when the innovation gate is off
+
+
 class NavFilter:
     """Strapdown INS with a closed-loop error-state Kalman filter for B realizations."""
 
@@ -145,6 +148,9 @@ class NavFilter:
         self._hist_t = np.full(n_hist, -np.inf)
         self._hist_i = 0
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
+        # latest innovation test ratio per update name: (NIS / gate threshold (B,), t_s)
+        self.test_ratios: dict[str, tuple[np.ndarray, float]] = {}
+        self._reference_gates: dict[int, float] = {}
 
     # --- covariance ---------------------------------------------------------------
     def _initial_P(self):
@@ -283,8 +289,19 @@ class NavFilter:
         per_source = self.counters.setdefault(f"{name}_rejected", np.zeros(self.B, int))
         per_source += rejected
         self.counters["updates"] += acc
+        self._test_ratio(name, nis, innov.shape[1], thr, considered)
         self.feedback()
         return UpdateStatus(name, innov, nis, acc, rejected)
+
+    def _test_ratio(self, name, nis, dof, thr, considered) -> None:
+        """Keep NIS / gate threshold of the realizations ``considered`` (> 1: rejected);
+        with the gate off, against the threshold of ``REFERENCE_GATE_PROBABILITY``."""
+        if thr is None or not np.isfinite(thr):
+            thr = self._reference_gates.get(dof)
+            if thr is None:
+                thr = self._reference_gates[dof] = chi2_gate(dof, REFERENCE_GATE_PROBABILITY)
+        old = self.test_ratios.get(name, (np.full(self.B, np.nan), 0.0))[0]
+        self.test_ratios[name] = (np.where(considered, nis / thr, old), self.t_s)
 
     def feedback(self) -> None:
         """Move the estimated INS errors into the solution and sensor estimates; reset."""
