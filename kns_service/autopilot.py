@@ -302,6 +302,7 @@ class AutopilotLink:
         self.connected = False
         self.last_heartbeat_s = -math.inf
         self._boot_s: float | None = None
+        self._reboot_s = -math.inf
         self._queue: deque[_Command] = deque()
         self.received: dict[str, int] = {}
         self._snapshots: deque[tuple[float, dict[str, int]]] = deque()
@@ -358,7 +359,8 @@ class AutopilotLink:
             self._restart(t_s)
         elif not self.connected or gap > self.cfg.heartbeat_timeout_s:
             self.connected = True
-            self._reboot(t_s, f"heartbeat back after {gap:.1f} s")
+            if t_s - self._reboot_s > self.cfg.heartbeat_timeout_s:   # else: seen already
+                self._reboot(t_s, f"heartbeat back after {gap:.1f} s")
 
     def _system_time(self, msg, t_s: float) -> None:
         boot_s = msg.time_boot_ms * 1e-3
@@ -423,6 +425,7 @@ class AutopilotLink:
 
     def _reboot(self, t_s: float, why: str) -> None:
         self.counters.reboots += 1
+        self._reboot_s = t_s
         self._notice("warning", f"KNS: autopilot reboot ({why}): asking streams"
                                 f"{' and origin' if self.origin_wanted else ''} again")
         self._restart(t_s)
@@ -529,18 +532,20 @@ class AutopilotLink:
         t0, _ = snaps[0]
         if t_s - t0 < window:
             return
+        span = t_s - t0
         for st in self.streams:
-            if st.state not in ("accepted", "no_ack") or t_s - st.settled_s < window:
-                continue
+            if st.state not in ("accepted", "no_ack") or not t0 >= st.settled_s:
+                continue                   # the window must lie wholly after the answer
             spec, hz = st.spec, self.measured_hz(st.spec.name)
             too_slow_nav = hz < spec.nav_min_hz
-            low = too_slow_nav or hz < self.cfg.min_rate_fraction * spec.rate_hz
+            # one message of slack: a 1 Hz stream over a 2 s window may show 1 of 2
+            low = too_slow_nav or (hz * span + 1.0 < self.cfg.min_rate_fraction * spec.rate_hz * span)
             if low and not st.low:
                 st.low = True
                 self.counters.rates_low += 1
-                what = "too slow for navigation" if too_slow_nav else "low"
+                what = "too slow to navigate" if too_slow_nav else "low rate"
                 self._notice(spec.severity if too_slow_nav else "warning",
-                             f"KNS: {spec.name} {what}: {hz:.0f} Hz of {spec.rate_hz:g} Hz asked")
+                             f"KNS: {spec.name} {hz:.0f}/{spec.rate_hz:g} Hz: {what}")
             elif not low and st.low:
                 st.low = False
                 self._notice("info", f"KNS: {spec.name} back to {hz:.0f} Hz")

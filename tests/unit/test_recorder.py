@@ -19,7 +19,7 @@ def _sol(t=1.5):
                        euler_rad=(0.1, 0.2, 0.3), omega_b_radps=(1e-9, 2e-9, 3e-9),
                        cov_pos_ned_m2=np.full((3, 3), np.nan), cov_vel_ned_m2ps2=np.eye(3) / 3,
                        cov_att_rad2=np.diag([1e-7, 2e-7, 3e-7]), reset_counter=7, quality=55,
-                       tau_gnss_s=1.0999999999999999)
+                       tau_gnss_s=1.0999999999999999, test_ratios=(0.25, 1.5, 1.5, 1e-3))
 
 
 def _rec(tmp_path, **kw):
