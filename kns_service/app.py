@@ -50,7 +50,7 @@ from drivers.samples import TimeSync
 from drivers.transports import TransportClosed, UdpTransport, transport_for_url
 from drivers.validation import Limits
 
-from .autopilot import AutopilotLink, stream_plan
+from .autopilot import AutopilotLink, daemon_plan, describe
 from .config import DaemonConfig, InputConfig
 from .fusion import FusionCore
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
@@ -399,9 +399,7 @@ class App:
         if not cfg.output_link:
             return None
         ap = cfg.autopilot
-        plan = stream_plan(ap, cfg.input(cfg.output_link).fused_kinds, cfg.fusion.imu_rate_hz,
-                           cfg.timing.timesync)
-        link = AutopilotLink(ap, plan, self.pipeline.output,
+        link = AutopilotLink(ap, daemon_plan(cfg), self.pipeline.output,
                              origin_wanted=ap.origin_wanted(cfg.output.gps_input_rate_hz),
                              geoid_undulation_m=cfg.output.geoid_undulation_m,
                              on_notice=self._autopilot_notice)
@@ -478,10 +476,7 @@ class App:
                      self.cfg.output.global_position_rate_hz, self.cfg.output.gps_input_rate_hz,
                      self.cfg.output.estimator_status_rate_hz)
             if self.autopilot is not None:
-                log.info("autopilot profile %s: asking %s; origin %s", self.cfg.autopilot.profile,
-                         ", ".join(f"{st.spec.name} {st.spec.rate_hz:g} Hz"
-                                   for st in self.autopilot.streams) or "no streams",
-                         "sent once valid" if self.autopilot.origin_wanted else "not sent")
+                log.info("%s", describe(self.cfg))
             self._warm_up()
             # everything loaded so far (modules, dialects, the core) is never garbage: keep
             # it out of the collector's full passes, which would otherwise stall the loop

@@ -223,6 +223,23 @@ def stream_plan(ap: AutopilotConfig, fc_kinds, imu_rate_hz: float,
             for name, hz, nav_min, sev in wanted if hz > 0.0]
 
 
+def daemon_plan(cfg) -> list[StreamSpec]:
+    """The streams a DaemonConfig asks of the autopilot on its output link (none without
+    one)."""
+    if not cfg.output_link:
+        return []
+    return stream_plan(cfg.autopilot, cfg.input(cfg.output_link).fused_kinds,
+                       cfg.fusion.imu_rate_hz, cfg.timing.timesync)
+
+
+def describe(cfg) -> str:
+    """One line: the profile, the streams asked, whether the origin is sent."""
+    ap = cfg.autopilot
+    asked = ", ".join(f"{s.name} {s.rate_hz:g} Hz" for s in daemon_plan(cfg)) or "no streams"
+    origin = "sent once valid" if ap.origin_wanted(cfg.output.gps_input_rate_hz) else "not sent"
+    return f"autopilot profile {ap.profile}: asking {asked}; origin {origin}"
+
+
 # --- the link state machine ----------------------------------------------------------------
 _RESULT_NAMES = {e: v.name for e, v in mavlink.enums["MAV_RESULT"].items()}
 _NOT_AN_AUTOPILOT = (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,

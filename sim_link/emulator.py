@@ -11,7 +11,12 @@ Protocols (docs/emulator.md has the full contract):
   rate (mean rates over the interval, SI, FRD), GPS_INPUT at the GNSS rate, DISTANCE_SENSOR
   and OPTICAL_FLOW at the RVS rate. SET_MESSAGE_INTERVAL changes these rates (decimation
   of the device's own samples; never faster than the device) and is answered with
-  COMMAND_ACK.
+  COMMAND_ACK (DENIED for the messages in ``refuse_streams``); SET_GPS_GLOBAL_ORIGIN is
+  echoed with GPS_GLOBAL_ORIGIN, MAV_CMD_DO_SET_HOME accepted. A simulated reboot
+  (``reboot_at_s``, or :meth:`Emulator.reboot`): HEARTBEAT, SYSTEM_TIME and TIMESYNC stop
+  and commands go unanswered for ``reboot_gap_s`` (FC seconds), the stream intervals return
+  to their defaults, and SYSTEM_TIME's time_boot_ms starts again from 0; the sensor
+  messages keep their time stamps, so that the flight stays scoreable.
 - ``serial-frames``: the IMU as KNS IMU frames (increments), the RVS as KNS RVS frames and
   the GNSS receiver as UBX NAV-PVT, each to its own UDP port, each device with its own
   clock; the flight-controller link (HEARTBEAT, SYSTEM_TIME, TIMESYNC, the daemon's
@@ -152,6 +157,9 @@ class EmulatorConfig:
     max_tx_buffer_bytes: int = 1 << 20          # per socket; beyond it a packet is dropped (counted)
     rx_queue_size: int = 4096                   # received datagrams held; the oldest is dropped beyond
     batch_events: int = 512                     # samples generated per batch (one batch prefetched)
+    refuse_streams: tuple[str, ...] = ()        # SET_MESSAGE_INTERVAL for these: DENIED
+    reboot_at_s: float | None = None            # simulated s from the start of play: reboot once
+    reboot_gap_s: float = 5.0                   # FC s of silence of a reboot
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
@@ -401,6 +409,9 @@ class Emulator:
         self.device_links: dict = {}
         self.wall_s: float | None = None
         self.cpu_s: float | None = None
+        self.reboots: list[dict] = []
+        self._rebooting_until_fc = -math.inf
+        self._boot_fc_s = 0.0                    # FC clock at the latest (simulated) boot
 
     # --- streams ------------------------------------------------------------------
     def _make_streams(self) -> dict[int, Stream]:
@@ -461,7 +472,24 @@ class Emulator:
 
     def _system_time(self, fc_s: float) -> bytes:
         unix_s = GPS_EPOCH_UNIX_S + self.gps_seconds(fc_s) - GPS_MINUS_UTC_S
-        return self._pack(self._mav.system_time_encode(round(unix_s * 1e6), round(fc_s * 1e3)))
+        return self._pack(self._mav.system_time_encode(round(unix_s * 1e6),
+                                                       round((fc_s - self._boot_fc_s) * 1e3)))
+
+    def rebooting(self, fc_s: float | None = None) -> bool:
+        """Whether the flight controller is (simulated) rebooting at FC time ``fc_s``."""
+        return (self.fc_now_s() if fc_s is None else fc_s) < self._rebooting_until_fc
+
+    def reboot(self) -> None:
+        """Simulate a reboot now (see the module docstring)."""
+        fc = self.fc_now_s()
+        self._rebooting_until_fc = fc + self.cfg.reboot_gap_s
+        self._boot_fc_s = fc + self.cfg.reboot_gap_s
+        for st in self.streams.values():
+            st.interval_s, st.count = st.default_interval_s, 0
+        t_s = None if self._fc_flight0_s is None else fc - self._fc_flight0_s
+        self.reboots.append({"t_s": t_s, "gap_s": self.cfg.reboot_gap_s})
+        log.info("emulator: flight controller reboot at t=%s s (%.1f s of silence)",
+                 "-" if t_s is None else f"{t_s:.1f}", self.cfg.reboot_gap_s)
 
     def _emit(self, t_s: float, kind: int, payload) -> None:
         fc_s = self._fc_flight0_s + t_s
@@ -666,8 +694,12 @@ class Emulator:
         next_fc = {s.name: self.fc_now_s() for s in clocked}
         while True:
             fc = self.fc_now_s()
+            at = self.cfg.reboot_at_s
+            if (at is not None and not self.reboots and self._fc_flight0_s is not None
+                    and fc >= self._fc_flight0_s + at):
+                self.reboot()
             for s in clocked:
-                if s.interval_s is None:
+                if s.interval_s is None or self.rebooting(fc):
                     next_fc[s.name] = fc
                     continue
                 if fc >= next_fc[s.name] - 1e-9:
@@ -721,7 +753,9 @@ class Emulator:
         self.rx_stats["from_peer"][key] = self.rx_stats["from_peer"].get(key, 0) + 1
         if name == "HEARTBEAT" and src != (self.cfg.system_id, self.cfg.component_id):
             self._peer_seen.set()
-        if name == "TIMESYNC":
+        if self.rebooting(fc_rx_s) and name != "HEARTBEAT":
+            self.rx_stats["while_rebooting"] = self.rx_stats.get("while_rebooting", 0) + 1
+        elif name == "TIMESYNC":
             self._timesync(msg, fc_rx_s)
         elif name in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg, src, fc_rx_s)
@@ -783,6 +817,8 @@ class Emulator:
         name = G.mavlink_map[msg_id].msgname if msg_id in G.mavlink_map else str(msg_id)
         if st is None:
             result = G.MAV_RESULT_UNSUPPORTED
+        elif name in self.cfg.refuse_streams:
+            result = G.MAV_RESULT_DENIED
         elif interval_us == -1:
             st.interval_s, result = None, G.MAV_RESULT_ACCEPTED
         elif interval_us == 0:
@@ -966,6 +1002,7 @@ class Emulator:
             "stream_requests": list(self.requests),
             "commands": list(self.commands),
             "commands_total": self.commands_total,
+            "reboots": list(self.reboots),
             "timesync": self.timesync,
             "clocks": {"fc_boot_s": cfg.clocks.fc_boot_s, "fc_at_flight_start_s": self._fc_flight0_s,
                        "gps_start_utc": cfg.clocks.gps_start_utc},

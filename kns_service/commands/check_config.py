@@ -21,6 +21,9 @@ def summary(cfg) -> str:
                  f"ODOMETRY {o.odometry_rate_hz:g} Hz {o.odometry_frame}/BODY_FRD "
                  f"{o.estimator_type}, GLOBAL_POSITION_INT {o.global_position_rate_hz:g} Hz, "
                  f"GPS_INPUT {o.gps_input_rate_hz:g} Hz, time base {o.time_base}")
+    if cfg.output_link:
+        from ..autopilot import describe
+        lines.append(f"  {describe(cfg)}")
     r = cfg.recorder
     lines.append(f"  recorder: {'on, ' + r.path if r.enabled else 'off'}")
     return "\n".join(lines)

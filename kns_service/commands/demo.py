@@ -65,6 +65,7 @@ class Daemon:
         self.cmd = [sys.executable, "-m", "kns_service.cli", "run", "--config", str(config),
                     "--stats", str(stats_path)]
         self.log_path = log_path
+        self.stats_path = stats_path
         self.proc: subprocess.Popen | None = None
         self._log = None
 
@@ -131,11 +132,34 @@ async def _fly(cfg, daemon: Daemon, printer):
     return report, emu, died
 
 
+def autopilot_lines(stats_path: Path) -> list[str]:
+    """The daemon's side of the autopilot conversation (from its stats file) as text lines:
+    each stream asked, its answer, ack round trip and measured rate; the origin."""
+    import json
+    try:
+        ap = json.loads(Path(stats_path).read_text()).get("autopilot")
+    except (OSError, ValueError):
+        return []
+    if not ap:
+        return []
+    c = ap["counters"]
+    streams = ", ".join(
+        f"{name} {s['requested_hz']:g} Hz {s['state']}"
+        + (f" ({s['ack_rtt_ms']:.1f} ms)" if s.get("ack_rtt_ms") is not None else "")
+        + (f" {s['measured_hz']:.0f} Hz measured" if isinstance(s.get("measured_hz"), float)
+           and s["measured_hz"] == s["measured_hz"] else "")
+        for name, s in ap["streams"].items())
+    return [f"daemon's autopilot link ({ap['target'] or 'no autopilot heard'}): {streams or 'no streams asked'}",
+            f"  acks {c['acks_accepted']} accepted / {c['acks_refused']} refused, {c['retries']} retries, "
+            f"{c['no_ack']} unanswered; reboots {c['reboots']}; origin {ap['origin']['state']} "
+            f"(sent {c['origin_sent']}, confirmed {c['origin_confirmed']}); low-rate reports {c['rates_low']}"]
+
+
 def run_demo(args) -> int:
     from sim_link.emulator import EmulatorConfig, PeerTimeout
     from sim_link.scenario import load_scenario
 
-    from .emulate import StatusPrinter, summary_lines
+    from .emulate import StatusPrinter, fc_behaviour, summary_lines
 
     config = Path(args.config)
     why = daemon_missing(config)
@@ -146,7 +170,8 @@ def run_demo(args) -> int:
     out = Path(args.out)
     scn = load_scenario(args.scenario)
     emu_cfg = EmulatorConfig(scenario=scn, seed=args.seed, speedup=args.speedup, target_url=fc_target(config),
-                             wait_peer_s=args.wait_peer, require_peer=True, linger_s=1.0)
+                             wait_peer_s=args.wait_peer, require_peer=True, linger_s=1.0,
+                             **fc_behaviour(args))
     hold = scn.initial.alignment_s if scn.trajectory.speed_mps == 0.0 else 0.0
     flight_s = scn.trajectory.duration_s + hold
     print(f"KNS demo: the daemon (kns run --config {config.relative_to(ROOT) if config.is_relative_to(ROOT) else config})"
@@ -177,6 +202,7 @@ def run_demo(args) -> int:
     js, png = emu.write_report(out, report)
     print()
     print("\n".join(summary_lines(report)))
+    print("\n".join(autopilot_lines(daemon.stats_path)))
     print(f"\nreport: {js}\nplot:   {png}\ndaemon log: {daemon.log_path} (exit status {rc})")
     print(f"wall time {time.monotonic() - t0:.0f} s")
     if note:
@@ -192,12 +218,15 @@ def run_demo(args) -> int:
 
 
 def register(sub) -> None:
+    from .emulate import add_fc_behaviour_options
+
     p = sub.add_parser("demo", help="the daemon and the emulator on loopback: paper-rvs at x10, scored live")
     p.add_argument("--scenario", default="paper-rvs", help="scenario name or TOML path (default paper-rvs)")
     p.add_argument("--speedup", type=float, default=10.0, help="device clocks K times faster (default 10)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="the daemon's configuration")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="report, plot and daemon log")
+    add_fc_behaviour_options(p)
     p.add_argument("--wait-peer", type=float, default=90.0,
                    help="wall seconds to wait for the daemon's first HEARTBEAT")
     p.set_defaults(func=run_demo)

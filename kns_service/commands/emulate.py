@@ -131,9 +131,30 @@ def summary_lines(report: dict) -> list[str]:
     if reqs:
         asked = ", ".join(f"{r['message']} {_fmt(r['requested_hz'], '.0f')} Hz {r['result']}" for r in reqs[:8])
         lines.append(f"stream requests answered: {len(reqs)} ({asked}{', ...' if len(reqs) > 8 else ''})")
+    lines += origin_lines(report)
     rx = report.get("received", {})
     if rx:
         lines.append("received from the daemon: " + ", ".join(f"{k} {v}" for k, v in rx.items()))
+    return lines
+
+
+def origin_lines(report: dict) -> list[str]:
+    """The origin and home the daemon set on the emulated flight controller, and its
+    simulated reboots, as text lines."""
+    lines = []
+    cmds = report.get("commands", [])
+    origins = [c for c in cmds if c.get("message") == "SET_GPS_GLOBAL_ORIGIN"]
+    if origins:
+        o = origins[-1]
+        lines.append(f"origin set by the daemon (SET_GPS_GLOBAL_ORIGIN, echoed): {o['lat_e7'] * 1e-7:.7f} deg, "
+                     f"{o['lon_e7'] * 1e-7:.7f} deg, {o['alt_mm'] * 1e-3:.1f} m MSL, {len(origins)} time(s)")
+    homes = [c for c in cmds if c.get("name") == "MAV_CMD_DO_SET_HOME"]
+    if homes:
+        lines.append(f"home set by the daemon (MAV_CMD_DO_SET_HOME): {len(homes)} time(s), {homes[-1]['result']}")
+    for r in report.get("reboots", []):
+        t = r.get("t_s")
+        lines.append(f"simulated autopilot reboot at {'-' if t is None else f'{t:.0f}'} s "
+                     f"({r['gap_s']:g} s of silence)")
     return lines
 
 
@@ -146,7 +167,23 @@ def _config_from_args(args):
         scenario=load_scenario(args.scenario), seed=args.seed, protocol=args.protocol, speedup=args.speedup,
         target_url=args.target, bind_host=host or "127.0.0.1", bind_port=int(port), imu_url=args.imu_url,
         rvs_url=args.rvs_url, gnss_url=args.gnss_url, duration_s=args.duration, ground_hold_s=args.ground_hold,
-        wait_peer_s=args.wait_peer, linger_s=args.linger)
+        wait_peer_s=args.wait_peer, linger_s=args.linger, **fc_behaviour(args))
+
+
+def fc_behaviour(args) -> dict:
+    """EmulatorConfig keys of the flight controller's behaviour options (refusals, reboot)."""
+    return {"refuse_streams": tuple(args.refuse), "reboot_at_s": args.reboot_at,
+            "reboot_gap_s": args.reboot_gap}
+
+
+def add_fc_behaviour_options(p) -> None:
+    """--refuse, --reboot-at, --reboot-gap (shared by ``kns emulate`` and ``kns demo``)."""
+    p.add_argument("--refuse", action="append", default=[], metavar="MESSAGE",
+                   help="deny SET_MESSAGE_INTERVAL for MESSAGE (e.g. DISTANCE_SENSOR); repeatable")
+    p.add_argument("--reboot-at", type=float, default=None, metavar="S",
+                   help="simulate a flight-controller reboot S simulated seconds into the flight")
+    p.add_argument("--reboot-gap", type=float, default=5.0, metavar="S",
+                   help="flight-controller seconds of silence of the reboot (default 5)")
 
 
 async def run_emulator(cfg, out_dir: Path, printer: StatusPrinter | None):
@@ -215,4 +252,5 @@ def register(sub) -> None:
                    help="wall seconds to wait for the daemon's HEARTBEAT before flying (0: fly at once)")
     p.add_argument("--linger", type=float, default=1.0, help="wall seconds to listen after the last sample")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    add_fc_behaviour_options(p)
     p.set_defaults(func=run_emulate)
