@@ -14,7 +14,8 @@ Two layers:
   receive time), one reader task per input (the fusion loop: each chunk is recorded, then
   processed inline), HEARTBEAT and TIMESYNC timers, the autopilot link
   (:class:`~kns_service.autopilot.AutopilotLink`: stream requests, rate checks, reboots,
-  origin; fed by the flight-controller link's messages, polled every 0.1 s), the health task (systemd STATUS and
+  origin; fed by the flight-controller link's messages, polled every 0.1 s and right after
+  each COMMAND_ACK), the health task (systemd STATUS and
   watchdog, health log, source loss, recorder flush), a warm-up of the fusion core before
   READY, and a clean shutdown on request (SIGTERM/SIGINT in ``kns run``).
 
@@ -375,6 +376,7 @@ class App:
         self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
                                     on_event=self._on_event, clock=self.clock,
                                     wall_clock=self.wall_clock)
+        self._autopilot_wake = asyncio.Event()
         self.autopilot = self._autopilot_link()
         self._rx_clocks: dict[str, KernelReceiveClock] = {}
         self.transports = {}
@@ -409,6 +411,8 @@ class App:
     def _on_fc_message(self, msg, t_rx_s: float) -> None:
         try:
             self.autopilot.on_message(msg, t_rx_s)
+            if msg.get_type() == "COMMAND_ACK":
+                self._autopilot_wake.set()           # the next command need not wait
         except Exception as exc:                       # a malformed message: counted, never fatal
             self.autopilot.counters.bad_messages += 1
             log.debug("autopilot link: %s %s: %s", msg.get_type(), type(exc).__name__, exc)
@@ -605,7 +609,11 @@ class App:
             origin = out.origin if out.ever_valid else None
             for frame in self.autopilot.poll(self.clock(), origin):
                 self._send(self.cfg.output_link, frame, self.clock())
-            await asyncio.sleep(AUTOPILOT_POLL_S)
+            self._autopilot_wake.clear()
+            try:
+                await asyncio.wait_for(self._autopilot_wake.wait(), AUTOPILOT_POLL_S)
+            except TimeoutError:
+                pass
 
     def _pending_input(self, now_s: float) -> str | None:
         """A link whose received chunks wait unprocessed longer than the stall limit."""

@@ -566,3 +566,66 @@ def test_odometry_quiet_while_too_uncertain_then_resumes_with_bumped_reset_count
     texts = fc.statustexts()
     assert any(t.startswith("KNS gnss->inertial") for t in texts)
     assert any(t.startswith("KNS inertial->gnss") for t in texts)
+
+
+# --- the emulator as the flight controller ---------------------------------------------------
+def test_emulator_plays_the_flight_controller_refusal_and_reboot():
+    from sim_link.emulator import Emulator, EmulatorConfig
+    from sim_link.scenario import load_scenario
+    from tests.integration.test_emulator_daemon import LOOPBACK
+
+    fc_port, emu_port = free_udp_port(), free_udp_port()
+    text = LOOPBACK.read_text().replace("127.0.0.1:14550", f"127.0.0.1:{fc_port}")
+    for default in (14560, 14561, 14562):
+        text = text.replace(f"127.0.0.1:{default}", f"127.0.0.1:{free_udp_port()}")
+    text = text.replace('heading_source = "gnss"', 'heading_source = "gnss"\nstatic_s = 3.0')
+    text += "\n[autopilot]\n" if "[autopilot]" not in text else ""
+    text = text.replace('profile = "ardupilot"', 'profile = "ardupilot"\nheartbeat_timeout_s = 1.0')
+    scn = load_scenario("paper-rvs")
+    emu_cfg = EmulatorConfig(scenario=scn, duration_s=17.0, speedup=5.0, target_url=f"udpout:127.0.0.1:{fc_port}",
+                             bind_port=emu_port, ground_hold_s=5.0, wait_peer_s=10.0, require_peer=True,
+                             linger_s=1.0, refuse_streams=("DISTANCE_SENSOR",), reboot_at_s=8.0,
+                             reboot_gap_s=5.0)
+
+    class Keeping(Emulator):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.texts: list[str] = []
+
+        def _handle(self, msg, fc_rx_s):
+            if msg.get_type() == "STATUSTEXT":
+                self.texts.append(msg.text)
+            super()._handle(msg, fc_rx_s)
+
+    async def main():
+        app = App(parse_config_text(text))
+        daemon = asyncio.create_task(app.run())
+        await asyncio.wait_for(app.ready.wait(), 10.0)
+        emu = Keeping(emu_cfg)
+        try:
+            report = await asyncio.wait_for(emu.run(), 30.0)
+        finally:
+            app.request_stop("flight over")
+            await asyncio.wait_for(daemon, 10.0)
+        return report, app.stats()["autopilot"], emu.texts
+
+    report, stats, texts = asyncio.run(main())
+    assert len(report["reboots"]) == 1
+    t_reboot = report["reboots"][0]["t_s"] + 5.0           # simulated s from the start of play
+    reqs = report["stream_requests"]
+    before = {r["message"]: r["result"] for r in reqs if r["t_s"] is None or r["t_s"] < t_reboot}
+    after = {r["message"]: r["result"] for r in reqs if r["t_s"] is not None and r["t_s"] > t_reboot}
+    expected = {"HIGHRES_IMU": "MAV_RESULT_ACCEPTED", "DISTANCE_SENSOR": "MAV_RESULT_DENIED",
+                "OPTICAL_FLOW": "MAV_RESULT_ACCEPTED", "SYSTEM_TIME": "MAV_RESULT_ACCEPTED",
+                "TIMESYNC": "MAV_RESULT_ACCEPTED"}
+    assert before == expected and after == expected
+    origins = [c for c in report["commands"] if c.get("message") == "SET_GPS_GLOBAL_ORIGIN"]
+    assert len(origins) == 2 and origins[0]["lat_e7"] == origins[1]["lat_e7"]
+    assert report["origin"]["source"] == "SET_GPS_GLOBAL_ORIGIN"      # the scorer used it
+    c = stats["counters"]
+    assert c["reboots"] == 1 and c["acks_refused"] == 2 and c["origin_confirmed"] == 2
+    assert "KNS: DISTANCE_SENSOR at 10 Hz refused (DENIED)" in texts
+    from kns_service.commands.emulate import origin_lines
+    lines = origin_lines(report)
+    assert lines[0].startswith("origin set by the daemon") and "2 time(s)" in lines[0]
+    assert lines[-1].startswith("simulated autopilot reboot at")
