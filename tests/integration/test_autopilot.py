@@ -21,6 +21,7 @@ import logging
 import math
 import socket
 import time
+from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -31,6 +32,7 @@ from kns_service.mavlink_out import ned_from_origin_m
 from kns_service.nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2
 
 G = mavlink
+LOOPBACK = Path(__file__).resolve().parents[2] / "config" / "loopback.toml"
 LAT_DEG, LON_DEG, H_M = 47.0, 8.0, 500.0
 SET_INTERVAL = G.MAV_CMD_SET_MESSAGE_INTERVAL
 NAME_OF_ID = {v.id: v.msgname for v in G.mavlink_map.values()}
@@ -572,8 +574,6 @@ def test_odometry_quiet_while_too_uncertain_then_resumes_with_bumped_reset_count
 def test_emulator_plays_the_flight_controller_refusal_and_reboot():
     from sim_link.emulator import Emulator, EmulatorConfig
     from sim_link.scenario import load_scenario
-    from tests.integration.test_emulator_daemon import LOOPBACK
-
     fc_port, emu_port = free_udp_port(), free_udp_port()
     text = LOOPBACK.read_text().replace("127.0.0.1:14550", f"127.0.0.1:{fc_port}")
     for default in (14560, 14561, 14562):
