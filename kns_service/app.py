@@ -554,6 +554,8 @@ class App:
         stats = self.stats()
         log.info("final: %s; latency %s; outputs %s", self.pipeline.status_line(),
                  stats["latency"], stats["outputs"]["sent"])
+        if self.autopilot is not None:
+            log.info("final: autopilot %s", self.autopilot.summary())
         if self.recorder is not None:
             self.recorder.event(self.clock(), "stop", "clean shutdown")
             self.recorder.close()

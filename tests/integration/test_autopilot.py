@@ -571,7 +571,7 @@ def test_odometry_quiet_while_too_uncertain_then_resumes_with_bumped_reset_count
 
 
 # --- the emulator as the flight controller ---------------------------------------------------
-def test_emulator_plays_the_flight_controller_refusal_and_reboot():
+def test_emulator_plays_the_flight_controller_refusal_and_reboot(tmp_path):
     from sim_link.emulator import Emulator, EmulatorConfig
     from sim_link.scenario import load_scenario
     fc_port, emu_port = free_udp_port(), free_udp_port()
@@ -629,3 +629,12 @@ def test_emulator_plays_the_flight_controller_refusal_and_reboot():
     lines = origin_lines(report)
     assert lines[0].startswith("origin set by the daemon") and "2 time(s)" in lines[0]
     assert lines[-1].startswith("simulated autopilot reboot at")
+    # the demo's summary of the daemon's side, from its stats file
+    import json
+
+    from kns_service.commands.demo import autopilot_lines
+    (tmp_path / "stats.json").write_text(json.dumps({"autopilot": stats}))
+    head, counts = autopilot_lines(tmp_path / "stats.json")
+    assert head.startswith("daemon's autopilot link (1/1): HIGHRES_IMU 100 Hz accepted (")
+    assert "DISTANCE_SENSOR 10 Hz refused" in head
+    assert "2 refused" in counts and "reboots 1" in counts and "origin confirmed (sent 2, confirmed 2)" in counts
