@@ -206,3 +206,30 @@ def test_origin_once_then_after_reboot_and_echo_confirms():
     assert frames == ["COMMAND_LONG", "SET_GPS_GLOBAL_ORIGIN"]
     assert link.counters.origin_sent == 4 and link.counters.heartbeat_lost == 1
     assert any("reboot (heartbeat back after 4.1 s)" in n[1] for n in notices)
+
+
+# --- the core's test ratios (what ESTIMATOR_STATUS reports) ---------------------------------
+def test_fusion_core_reports_fresh_test_ratios_only():
+    from drivers.samples import GnssFix, ImuSample
+    from kns_service.fusion import TEST_RATIO_MAX_AGE_S, FusionCore
+    from kns_service.nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2
+
+    fusion = parse_config_text(BASE + "[fusion]\nimu_rate_hz = 20.0\n[fusion.alignment]\nstatic_s = 1.0\n"
+                               "heading_source = 'config'\n").fusion
+    core, dt, lat = FusionCore(fusion), 0.05, math.radians(47.0)
+    w = (OMEGA_IE_RADPS * math.cos(lat), 0.0, -OMEGA_IE_RADPS * math.sin(lat))
+    f = (0.0, 0.0, -gravity_scalar_mps2(lat, 500.0))
+    ratios = {}
+    for k in range(1, 400):
+        t = k * dt
+        core.push(ImuSample(t_device_s=t, t_rx_s=t, source="imu", omega_b_radps=w, f_b_mps2=f,
+                            dt_s=dt if k > 1 else None), t)
+        if k % 4 == 0 and t < 10.0:
+            core.push(GnssFix(t_device_s=t, t_rx_s=t, source="gnss", lat_rad=lat, lon_rad=math.radians(8.0),
+                              h_m=500.0, v_ned_mps=(0.0, 0.0, 0.0), sigma_h_m=1.0, sigma_v_m=2.0,
+                              sigma_vel_mps=0.2, fix_type=3, ready=True, t_valid_s=t), t)
+        if k in (180, 398):
+            ratios[k] = core.solution().test_ratios
+    vel, pos_h, pos_v, hagl = ratios[180]                 # GNSS fused just now: finite, not rejected
+    assert 0.0 <= vel < 1.0 and 0.0 <= pos_h < 1.0 and pos_v == pos_h and math.isnan(hagl)
+    assert 398 * dt - 10.0 > TEST_RATIO_MAX_AGE_S and all(math.isnan(r) for r in ratios[398])

@@ -175,3 +175,22 @@ def test_heartbeat_statustext_timesync():
     assert [c.chunk_seq for c in chunks] == [0, 1] and "".join(c.text for c in chunks) == long
     (ts,) = _decode([out.timesync(0, 123456789)])
     assert (ts.tc1, ts.ts1) == (0, 123456789)
+
+
+def test_estimator_status_carries_the_test_ratios():
+    out = _out(estimator_status_rate_hz=1.0)
+    (m,) = _decode(out.frames(_solution(test_ratios=(0.25, 1.5, 1.5, math.nan)), ["ESTIMATOR_STATUS"], 0))
+    assert (m.vel_ratio, m.pos_horiz_ratio, m.pos_vert_ratio) == pytest.approx((0.25, 1.5, 1.5))
+    assert m.hagl_ratio == 0.0 and m.mag_ratio == 0.0 and m.tas_ratio == 0.0     # not run / not measured
+    assert m.pos_horiz_accuracy == pytest.approx(math.sqrt(6.5), rel=1e-6)
+
+
+def test_quiet_while_too_uncertain_then_resumes_with_a_bump():
+    out = _out(max_sigma_h_m=5.0)                        # the solution's sigma_h: sqrt(6.5) = 2.55 m
+    assert len(out.frames(_solution(), ["ODOMETRY"], 0)) == 1
+    wide = _solution(cov_pos_ned_m2=np.diag([36.0, 36.0, 16.0]))
+    assert not out.usable(wide) and out.frames(wide, ["ODOMETRY", "GLOBAL_POSITION_INT"], 0) == []
+    assert out.counters.quiet_episodes == 1
+    (m,) = _decode(out.frames(_solution(), ["ODOMETRY"], 0))
+    assert m.reset_counter == 4                          # the core's 3, plus the resumption
+    assert _out().usable(wide)                           # 0 = no limit
