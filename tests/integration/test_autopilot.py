@@ -529,12 +529,13 @@ def test_profile_frames_estimator_and_messages(profile, output, frame, estimator
     odo = fc.messages("ODOMETRY")
     assert {(m.frame_id, m.child_frame_id, m.estimator_type) for m in odo} == {(frame, G.MAV_FRAME_BODY_FRD,
                                                                                 estimator)}
+    # exactly these messages: no GPS_INPUT, no origin; ESTIMATOR_STATUS by the px4 profile's default
     types = _message_types(fc)
-    assert "GPS_INPUT" not in types and "SET_GPS_GLOBAL_ORIGIN" not in types
+    common = {"HEARTBEAT", "COMMAND_LONG", "TIMESYNC", "STATUSTEXT", "ODOMETRY", "GLOBAL_POSITION_INT"}
     if profile == "px4":
-        assert daemon_cfg.output.odometry_rate_hz == 50.0 and "ESTIMATOR_STATUS" in types
+        assert daemon_cfg.output.odometry_rate_hz == 50.0 and types == common | {"ESTIMATOR_STATUS"}
     else:                                              # generic: today's defaults, no status
-        assert daemon_cfg.output.estimator_status_rate_hz == 0.0 and "ESTIMATOR_STATUS" not in types
+        assert daemon_cfg.output.estimator_status_rate_hz == 0.0 and types == common
     st = fc.messages("ESTIMATOR_STATUS")
     if st:                                             # GNSS fused: its test ratios, finite
         assert all(m.pos_horiz_accuracy > 0.0 for m in st)
