@@ -292,7 +292,7 @@ class AutopilotCounters:
     origin_sent: int = 0              # SET_GPS_GLOBAL_ORIGIN frames
     origin_confirmed: int = 0
     origin_mismatch: int = 0          # GPS_GLOBAL_ORIGIN echoes not ours
-    bad_messages: int = 0             # fields out of range in a message we use
+    bad_messages: int = 0             # messages whose handling failed (counted by the daemon)
 
 
 class AutopilotLink:
@@ -321,10 +321,10 @@ class AutopilotLink:
         self._boot_s: float | None = None
         self._reboot_s = -math.inf
         self._queue: deque[_Command] = deque()
-        self.received: dict[str, int] = {}
+        self.received: dict[str, int] = {}          # messages from the autopilot, by name
         self._snapshots: deque[tuple[float, dict[str, int]]] = deque()
         self.origin_e7: tuple[int, int, int] | None = None    # lat degE7, lon degE7, alt mm MSL
-        self.origin_state = "waiting"        # waiting / sent / confirmed / unconfirmed
+        self.origin_state = "waiting"        # waiting / due / sent / confirmed / unconfirmed
         self._origin_sent_s = math.nan
         self._origin_attempts = 0
 
@@ -332,12 +332,12 @@ class AutopilotLink:
     def on_message(self, msg, t_s: float) -> None:
         """One message from the autopilot's link received at ``t_s`` (monotonic s)."""
         name = msg.get_type()
-        self.received[name] = self.received.get(name, 0) + 1
         if name == "HEARTBEAT":
             self._heartbeat(msg, t_s)
-        elif not self._from_target(msg):
+        if not self._from_target(msg):
             return
-        elif name == "COMMAND_ACK":
+        self.received[name] = self.received.get(name, 0) + 1
+        if name == "COMMAND_ACK":
             self._ack(msg, t_s)
         elif name == "SYSTEM_TIME":
             self._system_time(msg, t_s)
