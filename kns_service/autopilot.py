@@ -568,11 +568,14 @@ class AutopilotLink:
                 self._notice("info", f"KNS: {spec.name} back to {hz:.0f} Hz")
 
     def measured_hz(self, name: str) -> float:
-        """Rate (Hz, monotonic) at which ``name`` arrived over the latest window."""
+        """Rate (Hz, monotonic) at which ``name`` arrived over the latest window of at
+        least ``rate_window_s``; NaN until one has passed since the (re)start."""
         if len(self._snapshots) < 2:
             return math.nan
         (t0, c0), (t1, c1) = self._snapshots[0], self._snapshots[-1]
-        return (c1.get(name, 0) - c0.get(name, 0)) / (t1 - t0) if t1 > t0 else math.nan
+        if t1 - t0 < self.cfg.rate_window_s:
+            return math.nan
+        return (c1.get(name, 0) - c0.get(name, 0)) / (t1 - t0)
 
     # --- reports -----------------------------------------------------------------------
     def stats(self) -> dict:

@@ -322,6 +322,8 @@ def test_stream_requests_acknowledged_and_rates_measured(transport):
         assert 0.0 < st["ack_rtt_ms"] < 250.0
     imu = stats["streams"]["HIGHRES_IMU"]["measured_hz"]
     assert 80.0 < imu < 120.0, imu
+    for name in ("GPS_RAW_INT", "DISTANCE_SENSOR"):          # +-1.5 messages over the 1 s window
+        assert abs(stats["streams"][name]["measured_hz"] - STREAMS_100HZ[name]) <= 0.2 * STREAMS_100HZ[name] + 1.5
     print(f"\n{transport}: ack round trips (ms) "
           + ", ".join(f"{n} {s['ack_rtt_ms']:.1f}" for n, s in stats["streams"].items())
           + "; measured Hz " + ", ".join(f"{n} {s['measured_hz']:.1f}" for n, s in stats["streams"].items()))
