@@ -125,7 +125,7 @@ class ScriptedFC:
             for name, interval in list(self.intervals.items()):
                 interval = max(interval, 1.0 / self.cap_hz.get(name, math.inf))
                 nxt = self._next.get(name, dev)
-                if dev - nxt > 5 * interval:
+                if dev - nxt > 50 * interval:          # a long stall: start again from now
                     nxt = dev
                 while nxt <= dev:
                     self._emit(name, nxt)
