@@ -21,10 +21,12 @@ class Reason(StrEnum):
     UNSIGNED = "unsigned"  # unsigned MAVLink frame while signing is required
     LOST_FRAMES = "lost_frames"  # frames missing by the sequence counter (count of frames)
     DUPLICATE = "duplicate"  # frame counter repeated
+    REORDERED = "reordered"  # frame behind the newest of its sender (arrived late); frame kept
     COUNTER_RESET = "counter_reset"  # frame counter jumped backwards (device restart); frame kept
     NON_FINITE = "non_finite"  # NaN or infinity in a measured value
     OUT_OF_RANGE = "out_of_range"  # value outside the configured physical limits
     FIX_TOO_LOW = "fix_too_low"  # GNSS fix type below the configured minimum
+    STUCK = "stuck"  # measured values repeated bit for bit (a frozen sensor output)
     WRONG_ORIENTATION = "wrong_orientation"  # DISTANCE_SENSOR not looking down
     IGNORED = "ignored"  # well-formed message that maps to no sample (not logged)
 

@@ -104,3 +104,39 @@ def admit(samples: list[Sample], sample: Sample, lim: Limits, counters: Counters
         counters.accept(sample.source)
     else:
         counters.reject(sample.source, reason)
+
+
+class StuckDetector:
+    """Frozen sensor outputs: a measurement repeated bit for bit more than ``max_repeats``
+    times in a row. Real GNSS velocities and Doppler velocities carry noise well above
+    their resolution, so an exact repetition means a stuck device or a stale buffer
+    re-sent (a GNSS velocity of exactly zero is a receiver's static hold and passes).
+    Checked per source on valid samples: GNSS velocity (NED, m/s), Doppler
+    velocity (antenna axes, m/s) and radar height (m, with a longer run: the height
+    repeats at its centimetre resolution in level flight)."""
+
+    def __init__(self, max_repeats: int = 3, max_height_repeats: int = 20) -> None:
+        self.max_repeats, self.max_height_repeats = max_repeats, max_height_repeats
+        self._last: dict[tuple[str, str], object] = {}
+        self._runs: dict[tuple[str, str], int] = {}
+
+    def _key(self, s: Sample):
+        if not s.valid:
+            return None, 0
+        if isinstance(s, GnssFix):             # zero: a receiver's static hold, not stuck
+            return (s.v_ned_mps if s.v_ned_mps and any(s.v_ned_mps) else None), self.max_repeats
+        if isinstance(s, DopplerVelocity):
+            return (s.vx_a_mps, s.vz_a_mps), self.max_repeats
+        if isinstance(s, RadarAltitude):
+            return s.height_m, self.max_height_repeats
+        return None, 0
+
+    def stuck(self, s: Sample) -> bool:
+        """Whether ``s`` repeats its source's value more than the allowed run."""
+        value, limit = self._key(s)
+        if value is None:
+            return False
+        key = (s.source, type(s).__name__)     # one MAVLink message may carry two kinds
+        run = self._runs.get(key, 0) + 1 if self._last.get(key) == value else 0
+        self._last[key], self._runs[key] = value, run
+        return run > limit

@@ -46,7 +46,8 @@ from drivers.codecs.nmea import NmeaCodec, NmeaConfig
 from drivers.codecs.ubx import UbxCodec
 from drivers.samples import TimeSync
 from drivers.transports import TransportClosed, UdpTransport, transport_for_url
-from drivers.validation import Limits
+from drivers.counters import Reason
+from drivers.validation import Limits, StuckDetector
 
 from .config import DaemonConfig, InputConfig
 from .fusion import FusionCore
@@ -172,6 +173,7 @@ class NavPipeline:
         self.counters = {"chunks": 0, "samples": 0, "kind_filtered": 0, "output_instants": 0,
                          "timesync_answered": 0, "timesync_replies": 0}
         self.last_solution = None
+        self.stuck = StuckDetector()
 
     # --- the fusion loop ------------------------------------------------------------------
     def on_chunk(self, link: str, data: bytes, t_rx_s: float) -> None:
@@ -189,6 +191,9 @@ class NavPipeline:
                 continue
             if KIND_OF[type(s).__name__] not in L.kinds:
                 self.counters["kind_filtered"] += 1
+                continue
+            if self.stuck.stuck(s):
+                L.codec.counters.reject(s.source, Reason.STUCK)
                 continue
             if aligner.add(link, s) == "primary":
                 primary = True
@@ -289,6 +294,11 @@ class NavPipeline:
             out.update(L.codec.counters.as_dict())
         return out
 
+    def gate_counts(self) -> dict[str, int]:
+        """The filter's measurement updates and innovation-gate rejections, per measurement."""
+        f = self.core.filter
+        return {} if f is None else {k: int(v[0]) for k, v in f.counters.items()}
+
     def latency_summary(self) -> dict[str, float]:
         """Median, p99 and max of IMU arrival -> ODOMETRY built and sent, ms."""
         if not self.latencies_s:
@@ -314,6 +324,7 @@ class NavPipeline:
                 "clocks": {n: m.summary() for n, m in self.aligner.domains.items()},
                 "timesync": {n: vars(e) for n, e in self.aligner.timesync.items()},
                 "core": {k: int(v) for k, v in self.core.counters.items()},
+                "gate": self.gate_counts(),
                 "modes": [(float(t.t_s), t.old, t.new, t.reason)
                           for t in self.core.modes.transitions],
                 "outputs": {"sent": dict(self.output.counters.sent),

@@ -23,6 +23,8 @@ from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
 
 EARTH_G_MPS2 = 9.80665
+IMU_GAP_RATE_RADPS = 0.1        # body-rate change an IMU gap may hide (1 sigma), rad/s
+IMU_GAP_ACCEL_MPS2 = 3.0        # specific-force change an IMU gap may hide (1 sigma), m/s^2
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,10 @@ class FusionConfig:
     alignment: AlignmentConfig = param(default_factory=AlignmentConfig)
     imu_rate_hz: float = param(100.0, min=10.0, max=2000.0, unit="Hz",
                                doc="nominal IMU rate (filter tuning and gap detection)")
+    imu_gap_bridge_s: float = param(3.0, min=0.0, max=30.0, unit="s",
+                                    doc="an IMU gap up to this long is bridged by holding "
+                                        "the rates of the sample after it; GNSS is then "
+                                        "re-acquired (reset) at its next valid fix")
 
 
 @dataclass(frozen=True)
@@ -118,7 +124,7 @@ class FusionCore:
         self.gnss: GnssControl | None = None
         self.t_s: float | None = None
         self.reset_counter = 0
-        self.counters = {"imu": 0, "imu_gap": 0, "imu_invalid": 0, "gnss": 0,
+        self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0}
         self.terrain = cfg.terrain.build()
@@ -144,30 +150,66 @@ class FusionCore:
         if self.t_s is not None:
             self.modes.tick(self.t_s)
 
-    def _increments(self, s: ImuSample, t_s: float):
+    def _increments(self, s: ImuSample):
+        """(dtheta_b rad, dv_b m/s, dt s) over the sample's own interval, or None (the first
+        sample of a rate source, or no usable interval). Rate samples are integrated
+        trapezoidally; after a gap (an interval over 5 nominal periods) by holding the
+        sample's rates, and the integration restarts."""
         if s.dtheta_b_rad is not None:
             return np.asarray(s.dtheta_b_rad), np.asarray(s.dv_b_mps), float(s.dt_s)
         dt = s.dt_s
         if dt is None or not (0.0 < dt <= 5.0 / self.cfg.imu_rate_hz):
-            # first sample of a source, or a gap: restart the rate integration
             self._rates.pop(s.source, None)
-            self.counters["imu_gap"] += dt is not None
-            if self.filter is not None:
-                self.filter.ins.reset_history()
-            return None
+            if dt is None or dt <= 0.0:
+                return None
+            return np.asarray(s.omega_b_radps) * dt, np.asarray(s.f_b_mps2) * dt, dt
         integ = self._rates.setdefault(s.source, RateIntegrator())
         dth, dv = integ.push(np.asarray(s.omega_b_radps), np.asarray(s.f_b_mps2), dt)
         return dth, dv, dt
 
+    def _imu_gap(self, gap_s: float) -> bool:
+        """Count an IMU gap of ``gap_s`` s; whether it is to be bridged. A bridged gap adds
+        to the covariance what holding the rates may have missed, and GNSS is re-acquired
+        (reset) at its next valid fix either way: the INS coasted unobserved."""
+        self.counters["imu_gap"] += 1
+        if self.filter is None:
+            return False
+        self.gnss.request_reacquire()
+        if gap_s <= self.cfg.imu_gap_bridge_s:
+            self.counters["imu_gap_bridged"] += 1
+            L = self.filter.layout
+            for block, sigma in (("psi", IMU_GAP_RATE_RADPS * gap_s),
+                                 ("dv", IMU_GAP_ACCEL_MPS2 * gap_s),
+                                 ("dv_h", IMU_GAP_ACCEL_MPS2 * gap_s),
+                                 ("dr", 0.5 * IMU_GAP_ACCEL_MPS2 * gap_s ** 2)):
+                if block in L:
+                    self.filter.inflate(block, sigma)
+            return True
+        self.filter.ins.reset_history()
+        return False
+
     def _push_imu(self, s: ImuSample, t_s: float) -> None:
+        """One IMU sample. The INS integrates the time the timeline advanced since the
+        previous sample: when that differs from the sample's own interval by over half a
+        period (samples lost or rejected before it, or a late predecessor) the sample's
+        increments are scaled to it (its rates held over the time that passed); an advance
+        over 5 nominal periods is a gap (:meth:`_imu_gap`)."""
         if not s.valid:
             self.counters["imu_invalid"] += 1
             return
-        inc = self._increments(s, t_s)
+        prev_t_s = self.t_s
+        inc = self._increments(s)
         self.t_s = t_s
         if inc is None:
             return
         dth, dv, dt = inc
+        period_s = 1.0 / self.cfg.imu_rate_hz
+        advance_s = dt if prev_t_s is None else t_s - prev_t_s
+        if advance_s > 5.0 * period_s and not self._imu_gap(advance_s):
+            return
+        if advance_s > 0.0 and abs(advance_s - dt) > 0.5 * period_s:
+            self.counters["imu_interval_fixed"] += 1
+            dth, dv, dt = dth * (advance_s / dt), dv * (advance_s / dt), advance_s
         self.counters["imu"] += 1
         self._last_omega_b = dth / dt
         if self.filter is None:

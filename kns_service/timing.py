@@ -240,6 +240,7 @@ class TimeAligner:
         self.t_head_s: float | None = None      # newest primary IMU sample, fusion s
         self.t_core_s = -math.inf               # last released, fusion s
         self._t_primary_dev: float | None = None
+        self._last_primary_dev: tuple[float, float] | None = None   # (device, rx) s, kept
         self._heap: list = []
         self._seq = 0
         self.predictor = OutputPredictor()
@@ -333,9 +334,18 @@ class TimeAligner:
             dom.observe(t_dev, t_dev)
         else:
             t_dev = s.t_device_s
-            if dom.observe(t_dev, s.t_rx_s) and self.t_head_s is not None:
+            restarted = dom.observe(t_dev, s.t_rx_s)
+            last, self._last_primary_dev = self._last_primary_dev, (t_dev, s.t_rx_s)
+            # the IMU's own time stamps jumped against the receive times (the domain's model
+            # may have been restarted already by another message of the same clock that
+            # arrived first); a gap in the data advances both alike and is no jump
+            jumped = last is not None and abs((t_dev - last[0]) * dom.rate
+                                              - (s.t_rx_s - last[1])) > dom.jump_s
+            if (restarted or jumped) and self.t_head_s is not None:
                 # the IMU's clock restarted: the timeline continues where it was
-                step = s.dt_s if s.dt_s else 0.0
+                # the step is the receive-time advance in device seconds: the sample's own
+                # interval came from the jumped clock
+                step = max(s.t_rx_s - last[1], 0.0) / dom.rate if last is not None else 0.0
                 self.epoch_s = self.t_head_s + step - t_dev
                 self._t_primary_dev = None
                 self.counters["timeline_restarts"] += 1
@@ -424,20 +434,29 @@ class OutputPredictor:
 
     def __init__(self) -> None:
         self._pending: deque = deque()     # (t_s, dtheta_b_rad, dv_b_mps, dt_s, omega_b_radps)
+        self._last_t_s: float | None = None
 
     def add(self, t_s: float, s: ImuSample) -> None:
-        """A primary IMU sample at fusion time ``t_s`` (queued for the core)."""
+        """A primary IMU sample at fusion time ``t_s`` (queued for the core). Like the
+        core, it integrates the time the timeline advanced since the previous sample when
+        that differs from the sample's own interval (a gap, a lost predecessor, a device
+        clock jump the timeline stepped over)."""
+        prev, self._last_t_s = self._last_t_s, t_s
         if s.dtheta_b_rad is not None:
             dt = s.dt_s
             w = tuple(x / dt for x in s.dtheta_b_rad)
-            self._pending.append((t_s, s.dtheta_b_rad, s.dv_b_mps, dt, w))
+            dth, dv = s.dtheta_b_rad, s.dv_b_mps
         elif s.dt_s:
             dt = s.dt_s
             w, f = s.omega_b_radps, s.f_b_mps2
-            self._pending.append((t_s, (w[0] * dt, w[1] * dt, w[2] * dt),
-                                  (f[0] * dt, f[1] * dt, f[2] * dt), dt, w))
+            dth, dv = (w[0] * dt, w[1] * dt, w[2] * dt), (f[0] * dt, f[1] * dt, f[2] * dt)
         else:
             self._pending.append((t_s, None, None, 0.0, s.omega_b_radps))
+            return
+        if prev is not None and 0.0 < t_s - prev and abs(t_s - prev - dt) > 0.25 * dt:
+            k = (t_s - prev) / dt
+            dth, dv, dt = tuple(x * k for x in dth), tuple(x * k for x in dv), t_s - prev
+        self._pending.append((t_s, dth, dv, dt, w))
 
     def released(self, t_core_s: float) -> None:
         """Forget the samples the core has taken (time <= ``t_core_s``)."""

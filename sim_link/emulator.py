@@ -54,6 +54,7 @@ from drivers.codecs.ubx import encode_nav_pvt
 from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 from drivers.transports import Transport, transport_for_url
 
+from .faults import SUPPRESSED, SampleFaults
 from .scenario import Outage, Scenario
 from .scoring import Scorer, write_json, write_plot
 from .stream import SimulatedFlight
@@ -69,6 +70,7 @@ GPS_EPOCH_UNIX_S = 315_964_800          # 1980-01-06T00:00:00Z in Unix seconds
 GPS_MINUS_UTC_S = 18                    # leap seconds, GPS - UTC, since 2017-01-01
 WEEK_S = 604_800
 _IMU, _GNSS, _RVS = 0, 1, 2             # event kinds of the flight
+_DEVICE = {_IMU: "imu", _GNSS: "gnss", _RVS: "rvs"}
 _HIGHRES_IMU_ACC_GYRO = 0x3F
 _DISTANCE_MIN_CM = 20
 _DISTANCE_MAX_CM = 65_000               # u16 cm: the radar height beyond 650 m is out of range
@@ -152,6 +154,7 @@ class EmulatorConfig:
     max_tx_buffer_bytes: int = 1 << 20          # per socket; beyond it a packet is dropped (counted)
     rx_queue_size: int = 4096                   # received datagrams held; the oldest is dropped beyond
     batch_events: int = 512                     # samples generated per batch (one batch prefetched)
+    faults: tuple = ()                          # sim_link.faults.Fault: field-level ones applied here
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
@@ -401,6 +404,7 @@ class Emulator:
         self.device_links: dict = {}
         self.wall_s: float | None = None
         self.cpu_s: float | None = None
+        self.faults = SampleFaults(cfg.faults, seed=cfg.seed) if cfg.faults else None
 
     # --- streams ------------------------------------------------------------------
     def _make_streams(self) -> dict[int, Stream]:
@@ -463,8 +467,19 @@ class Emulator:
         unix_s = GPS_EPOCH_UNIX_S + self.gps_seconds(fc_s) - GPS_MINUS_UTC_S
         return self._pack(self._mav.system_time_encode(round(unix_s * 1e6), round(fc_s * 1e3)))
 
+    def motion_time_s(self) -> float | None:
+        """Simulated time now, s from the start of motion (None before the flight)."""
+        if self._mono_flight0 is None:
+            return None
+        return (self._clock() - self._mono_flight0) * self.cfg.speedup - self.hold_s
+
     def _emit(self, t_s: float, kind: int, payload) -> None:
         fc_s = self._fc_flight0_s + t_s
+        if self.faults is not None:                     # field-level faults (sim_link.faults)
+            payload, stamp_s = self.faults.apply(t_s - self.hold_s, _DEVICE[kind], payload)
+            if payload is SUPPRESSED:
+                return
+            fc_s += stamp_s
         if kind == _IMU:
             self._device_counts["imu"] += 1
             if self.cfg.protocol == "mavlink":

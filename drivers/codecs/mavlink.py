@@ -98,6 +98,10 @@ def _signed(frame: bytearray) -> bool:
     return frame[0] == _STX_V2 and bool(frame[2] & _IFLAG_SIGNED)
 
 
+_LATE_FRAMES = 16      # a frame at most this far behind its sender's newest is late, not a jump
+_IMU_MESSAGES = frozenset({"HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU"})
+
+
 def _vec(x: float, y: float, z: float, scale: float = 1.0) -> Vec3:
     return (x * scale, y * scale, z * scale)
 
@@ -178,8 +182,17 @@ class MavlinkCodec:
             return False
         seq = msg.get_seq()
         last = self._seq.get((sysid, compid))
+        step = 1 if last is None else (seq - last) & 0xFF
+        if step == 0:                      # the same frame again (a duplicated datagram)
+            self.counters.reject(self.source, Reason.DUPLICATE)
+            return False
+        if step > 0x100 - _LATE_FRAMES:    # just behind the newest: a late (reordered) frame
+            self.counters.reject(self.source, Reason.REORDERED)
+            # kept, the reorder window puts it in place -- except an IMU rate sample: its
+            # interval is taken from the previous sample, so the one after it covers it
+            return msg.get_type() not in _IMU_MESSAGES
         self._seq[(sysid, compid)] = seq
-        if last is not None and 1 < (step := (seq - last) & 0xFF) < 0x80:
+        if step > 1:
             self.counters.reject(self.source, Reason.LOST_FRAMES, step - 1)
         return True
 

@@ -33,6 +33,11 @@ class GnssControl:
         self.reacquire_after = reacquire_after
         self.last_valid_s = np.full(batch, -np.inf)     # previous valid epoch
 
+    def request_reacquire(self, mask=True) -> None:
+        """Re-acquire (reset to) the next valid fix, as after a gap in valid fixes: the
+        caller knows the INS coasted unobserved (e.g. over a gap in the IMU data)."""
+        self.last_valid_s = np.where(mask, -np.inf, self.last_valid_s)
+
     def handle(self, filt, ep: GnssEpoch) -> None:
         """Process one GNSS epoch."""
         valid = np.asarray(ep.valid, bool)

@@ -330,6 +330,14 @@ class NavFilter:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
         x[:, self._feedback_idx] = 0.0
 
+    def inflate(self, block: str, sigma) -> None:
+        """Add sigma^2 (per state of ``block``, in the block's unit) to the variances of
+        ``block`` in every realization: uncertainty the model did not see accrue (e.g. an
+        IMU gap bridged by holding the rates)."""
+        sl = self.layout[block]
+        idx = np.arange(sl.start, sl.stop)
+        self.P[:, idx, idx] += np.broadcast_to(np.asarray(sigma, float) ** 2, idx.shape)
+
     def reset_states(self, block: str, index: int, sigma, mask) -> None:
         """Set one state's variance to sigma^2 (per realization) and clear its
         correlations, for the realizations in ``mask`` (after an external alignment)."""
