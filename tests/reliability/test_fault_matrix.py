@@ -1,0 +1,210 @@
+"""The fault matrix: every fault of ``sim_link.faults`` on top of an accelerated flight of
+the paper-rvs vehicle, the real daemon (``kns run``, a subprocess) and the emulator over
+loopback UDP, byte-level faults through the fault proxy.
+
+GIVEN the paper-rvs vehicle (its IMU, GNSS and RVS error models and terrain), 12 s on the
+ground, then 185 s of flight: a take-off run to 45 m/s and alternating 90 deg turns and
+cruise, GNSS all along; played at x10 (three flights of about 20 s wall)
+WHEN each fault is injected in its own window of the flight (three flights of six or seven
+faults, 22 s apart)
+THEN for every fault: the daemon keeps running and exits cleanly; it counts the fault
+(a counter of the stats file, at least as large as what was injected, where the fault
+is countable) and logs it; the horizontal error (GLOBAL_POSITION_INT against truth)
+stays within the stated bound during the fault and the 10 s after it; it reports the
+degradation where the fault takes data away (mode leaves ``gnss``, a source lost, a
+larger reported sigma, outputs pausing); and it recovers: error under 10 m and mode
+``gnss`` in the window before the next fault.
+
+The figures measured are written to ``$KNS_FAULT_FIGURES`` (JSON) when set; docs/
+reliability.md holds those of a reference run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from sim_link.faults import Fault
+from sim_link.loopback_flight import LOOPBACK, fly
+from sim_link.scenario import load_scenario
+from sim_link.trajectory import Segment
+
+pytestmark = pytest.mark.skipif(not LOOPBACK.exists(), reason="config/loopback.toml missing")
+
+SPEEDUP = 10.0
+HOLD_S = 12.0
+MOTION_S = 185.0
+FIRST_S, SPACING_S = 25.0, 22.0          # first fault window (s of motion), spacing
+SETTLE_S = 10.0                          # the fault's window is judged until this after it
+RECOVERED_M = 10.0                       # horizontal error bound once recovered, m
+OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0}},
+             # at x10 a wall second is 10 s of flight: report sources silent for 1 s
+             "health": {"log_period_s": 1.0, "source_timeout_s": 0.1},
+             "output": {"global_position_rate_hz": 50.0}}      # 4 scored positions per s of flight
+
+
+@dataclass(frozen=True)
+class Case:
+    """One fault of the matrix and what the daemon must show for it."""
+
+    kind: str
+    duration_s: float
+    p: float = 1.0
+    value: float = 0.0
+    count: str = ""             # "codecs:<reason>" / "core:<key>" / "aligner:<key>" / "gate:<key>"
+    at_least: str = "applied"   # "applied": >= the injected count; "one": >= 1
+    log: str = ""               # regex a daemon log line must match
+    bound_m: float = 10.0       # horizontal error bound during the fault and SETTLE_S after, m
+    degraded: str = ""          # "mode" / "lost:<source>" / "sigma" / "pause" / "" (nothing lost)
+
+
+FLIGHTS = {
+    "bytes": (
+        Case("drop", 8.0, p=0.2, count="codecs:lost_frames", log=r"rejected \d+ \(lost_frames\)"),
+        Case("duplicate", 8.0, p=0.2, count="codecs:duplicate", log=r"rejected \d+ \(duplicate\)"),
+        Case("reorder", 8.0, p=0.2, count="codecs:reordered", log=r"rejected \d+ \(reordered\)"),
+        Case("jitter", 8.0, value=0.02, count="codecs:reordered", at_least="one",
+             log=r"rejected \d+ \(reordered\)"),
+        Case("burst", 8.0, value=0.1, count="", log=""),
+        Case("garbage", 8.0, p=0.2, count="codecs:garbage_bytes", log=r"rejected \d+ \(garbage_bytes\)"),
+        Case("crc", 8.0, p=0.2, count="codecs:crc", at_least="one", log=r"rejected \d+ \(crc\)"),
+    ),
+    "values": (
+        Case("imu_nan", 5.0, p=0.1, count="codecs:non_finite", log=r"HIGHRES_IMU:0: rejected \d+ \(non_finite\)"),
+        Case("gnss_nan", 5.0, count="codecs:non_finite", log=r"GPS_INPUT:0: rejected \d+ \(non_finite\)",
+             degraded="mode"),
+        Case("rvs_inf", 5.0, count="codecs:non_finite", log=r"OPTICAL_FLOW:0: rejected \d+ \(non_finite\)"),
+        Case("imu_out_of_range", 5.0, p=0.1, value=600.0, count="codecs:out_of_range",
+             log=r"HIGHRES_IMU:0: rejected \d+ \(out_of_range\)"),
+        Case("gnss_out_of_range", 5.0, value=80_000.0, count="codecs:out_of_range",
+             log=r"GPS_INPUT:0: rejected \d+ \(out_of_range\)", degraded="mode"),
+        Case("gnss_vel_frozen", 8.0, count="codecs:stuck", at_least="one",
+             log=r"GPS_INPUT:0: rejected \d+ \(stuck\)", degraded="mode"),
+        Case("rvs_stuck", 8.0, count="codecs:stuck", at_least="one", log=r"OPTICAL_FLOW:0: rejected \d+ \(stuck\)"),
+    ),
+    "events": (
+        Case("gnss_step", 8.0, value=100.0, count="gate:gnss_pos_rejected", at_least="one",
+             log=r"mode gnss -> rvs", degraded="mode"),
+        Case("imu_gap", 0.5, count="core:imu_gap_bridged", at_least="one", log=r"", degraded="sigma"),
+        Case("timestamp_back", 5.0, value=0.5, count="aligner:imu_not_increasing", at_least="one", log=r""),
+        Case("timestamp_jump", 5.0, value=30.0, count="aligner:timeline_restarts", at_least="one",
+             log=r"primary IMU fc/HIGHRES_IMU:0: device clock restarted"),
+        Case("device_disconnect", 8.0, count="", log=r"KNS source fc/GPS_INPUT:0 back",
+             degraded="lost:fc/GPS_INPUT:0"),
+        # 2 s of flight unseen, entering a turn: bridged by holding the rates
+        Case("fc_link_loss", 2.0, count="core:imu_gap_bridged", at_least="one",
+             log=r"KNS source fc/HIGHRES_IMU:0 lost", bound_m=25.0, degraded="pause"),
+    ),
+}
+
+
+def fault_scenario():
+    """paper-rvs, shortened: a take-off run and alternating 90 deg turns, GNSS all along."""
+    scn = load_scenario("paper-rvs")
+    turns = (Segment("turn", bank_deg=30.0, heading_change_deg=90.0), Segment("cruise", duration_s=10.0),
+             Segment("turn", bank_deg=30.0, heading_change_deg=-90.0), Segment("cruise", duration_s=10.0))
+    segs = (Segment("accelerate", to_speed_mps=45.0, duration_s=20.0),) + turns * 4
+    traj = replace(scn.trajectory, segment=segs, duration_s=MOTION_S, heading_deg=0.0)
+    tl = replace(scn.timeline, gnss_on_s=0.0, gnss_lost_s=None)
+    return replace(scn, name="paper-rvs-faults", trajectory=traj, timeline=tl)
+
+
+def _count(stats: dict, key: str) -> int:
+    table, _, name = key.partition(":")
+    if table == "codecs":
+        return sum(c.get(name, 0) for c in stats["codecs"].values())
+    return int(stats[table].get(name, 0))
+
+
+def _mode_at(modes: list[dict], t_s: float) -> str:
+    """The announced mode at ``t_s`` (s of motion)."""
+    m = "align"
+    for e in modes:
+        if e["t_motion_s"] is not None and e["t_motion_s"] <= t_s:
+            m = e["mode"]
+    return m
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    scn = fault_scenario()
+    out = {}
+    for name, cases in FLIGHTS.items():
+        faults = tuple(Fault(c.kind, FIRST_S + k * SPACING_S, c.duration_s, p=c.p, value=c.value)
+                       for k, c in enumerate(cases))
+        out[name] = fly(scn, tmp_path_factory.mktemp(name), speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
+                        overrides=OVERRIDES, timeout_s=120.0)
+    return out
+
+
+FIGURES: dict = {}
+
+
+@pytest.mark.parametrize("flight,k", [(f, k) for f, cases in FLIGHTS.items() for k in range(len(cases))],
+                         ids=[c.kind for cases in FLIGHTS.values() for c in cases])
+def test_fault(flights, flight, k):
+    case = FLIGHTS[flight][k]
+    r = flights[flight]
+    # the daemon kept running through the whole flight and shut down cleanly
+    assert r.returncode == 0, r.log[-3000:]
+    assert r.report["completed"], r.report["t_played_s"]
+    t0 = FIRST_S + k * SPACING_S
+    t1 = t0 + case.duration_s
+    applied = (r.proxy.applied if r.proxy is not None and case.kind in r.proxy.applied
+               else r.emulator.faults.applied)[case.kind]
+    assert applied > 0, "the fault was not injected"
+
+    # counted (at least what was injected, where each injected item is one count) and logged
+    counted = _count(r.stats, case.count) if case.count else None
+    if case.count:
+        assert counted >= (applied if case.at_least == "applied" else 1), (case.count, counted, applied)
+    if case.log:
+        assert re.search(case.log, r.log), case.log
+
+    rows = r.emulator.scorer.series("global_position_int")
+    t_m = rows[:, 0] - HOLD_S
+    during = (t_m >= t0) & (t_m < t1 + SETTLE_S)
+    before = (t_m >= t0 - 8.0) & (t_m < t0)
+    after = (t_m >= t1 + SETTLE_S) & (t_m < t0 + SPACING_S)
+    err_h = rows[:, 1]
+    assert during.sum() > 10 and after.sum() > 10
+    max_during = float(np.nanmax(err_h[during]))
+    assert max_during < case.bound_m, (max_during, case.bound_m)
+
+    # the degradation is reported while it lasts
+    modes = r.report["modes"]
+    if case.degraded == "mode":
+        seen = {e["mode"] for e in modes if t0 <= (e["t_motion_s"] or -1) < t1 + 4.0}
+        assert seen - {"gnss"}, modes
+    elif case.degraded.startswith("lost:"):
+        src = case.degraded.partition(":")[2]
+        assert re.search(rf"KNS source {re.escape(src)} lost", r.log)
+    elif case.degraded == "sigma":                                  # ODOMETRY's covariance
+        odo = r.emulator.scorer.series("odometry")
+        t_o = odo[:, 0] - HOLD_S
+        sig = odo[:, 7]
+        assert (np.nanmax(sig[(t_o >= t0) & (t_o < t1 + 2.0)])
+                > 1.2 * np.nanmax(sig[(t_o >= t0 - 8.0) & (t_o < t0)]))
+    elif case.degraded == "pause":
+        odo_t = rows[(t_m >= t0 - 1.0) & (t_m < t1 + 1.0), 0]
+        assert np.max(np.diff(odo_t)) > 0.8 * case.duration_s      # no output from nothing
+
+    # recovered before the next fault
+    max_after = float(np.nanmax(err_h[after]))
+    assert max_after < RECOVERED_M, max_after
+    assert _mode_at(modes, t0 + SPACING_S - 0.5) == "gnss", modes
+
+    FIGURES[case.kind] = {"applied": applied, "counted": counted, "counter": case.count,
+                          "max_err_h_m": round(max_during, 2), "bound_m": case.bound_m,
+                          "max_err_h_after_m": round(max_after, 2),
+                          "max_vel_err_mps": round(float(np.nanmax(rows[during, 3])), 2),
+                          "modes": [(round(e["t_motion_s"] - t0, 1), e["mode"]) for e in modes
+                                    if e["t_motion_s"] is not None and t0 <= e["t_motion_s"] < t0 + SPACING_S]}
+    path = os.environ.get("KNS_FAULT_FIGURES")
+    if path:
+        with open(path, "w") as f:
+            json.dump(FIGURES, f, indent=1)
