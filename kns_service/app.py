@@ -49,7 +49,9 @@ from drivers.transports import TransportClosed, UdpTransport, transport_for_url
 from drivers.counters import Reason
 from drivers.validation import Limits, StuckDetector
 
+from .calibration_store import CalibrationStore
 from .config import DaemonConfig, InputConfig
+from .nav import calibration as nav_calibration
 from .fusion import FusionCore
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
 from .mavlink_out import MavlinkOutput, sigma_h_v
@@ -145,7 +147,8 @@ class NavPipeline:
 
     ``send(link, frame, t_s)`` takes every output frame; ``on_solution(t_s, sol)`` every
     solution behind an output instant (the predicted one the outputs are built from);
-    ``on_event(t_s, kind, text)`` mode changes and faults. ``clock`` (monotonic s) is read
+    ``on_event(t_s, kind, text)`` mode changes and faults; ``prior`` a stored calibration
+    for a warm start (kns_service.calibration_store). ``clock`` (monotonic s) is read
     only to measure the latency of the outputs and to stamp TIMESYNC answers; without it
     (replay) the receive time stands in. ``wall_clock`` dates GPS_INPUT only.
     """
@@ -153,7 +156,7 @@ class NavPipeline:
     def __init__(self, cfg: DaemonConfig, *, send: Send | None = None,
                  on_solution: Callable | None = None, on_event: Callable | None = None,
                  clock: Callable[[], float] | None = None,
-                 wall_clock: Callable[[], float] = time.time) -> None:
+                 wall_clock: Callable[[], float] = time.time, prior: dict | None = None) -> None:
         self.cfg = cfg
         self.links = {i.name: Link(i, make_codec(i), frozenset(i.fused_kinds)) for i in cfg.inputs}
         timing = {i.name: SourceTiming(i.clock_domain, i.timestamps == "receive",
@@ -161,7 +164,7 @@ class NavPipeline:
                                                                         "doppler")})
                   for i in cfg.inputs}
         self.aligner = TimeAligner(cfg.timing, timing)
-        self.core = FusionCore(cfg.fusion)
+        self.core = FusionCore(cfg.fusion, prior=prior)
         self.output = MavlinkOutput(cfg.output, wall_clock=wall_clock)
         self.output_link = cfg.output_link
         self._send = send or (lambda link, frame, t_s: None)
@@ -325,6 +328,7 @@ class NavPipeline:
                 "timesync": {n: vars(e) for n, e in self.aligner.timesync.items()},
                 "core": {k: int(v) for k, v in self.core.counters.items()},
                 "gate": self.gate_counts(),
+                "warm_started": list(self.core.warm_started),
                 "modes": [(float(t.t_s), t.old, t.new, t.reason)
                           for t in self.core.modes.transitions],
                 "outputs": {"sent": dict(self.output.counters.sent),
@@ -377,9 +381,14 @@ class App:
                                      config_text=self.cfg.toml_text,
                                      config_source=self.cfg.source, wall_clock=self.wall_clock,
                                      version=_version())
+        self.calibration = None
+        prior = None
+        if self.cfg.calibration.path:
+            self.calibration = CalibrationStore(self.cfg, self.wall_clock)
+            prior = self.calibration.load()
         self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
                                     on_event=self._on_event, clock=self.clock,
-                                    wall_clock=self.wall_clock)
+                                    wall_clock=self.wall_clock, prior=prior)
         self._rx_clocks: dict[str, KernelReceiveClock] = {}
         self.transports = {}
         for i in self.cfg.inputs:
@@ -515,8 +524,23 @@ class App:
         log.info("shutting down: %s", self._stop_reason or "stop requested")
         raise _Stop
 
+    def save_calibration(self, why: str) -> bool:
+        """Save the calibration learnt so far, once the filter has had GNSS (else what it
+        holds is only the configured prior)."""
+        core = self.pipeline.core
+        if self.calibration is None or core.filter is None or core.gnss is None \
+                or not bool(core.gnss.acquired[0]):
+            return False
+        ok = self.calibration.save(nav_calibration.extract(core.filter), core.filter.t_s,
+                                   core.modes.mode)
+        if ok:
+            log.log(logging.INFO if why == "shutdown" else logging.DEBUG,
+                    "calibration saved (%s) to %s", why, self.calibration.path)
+        return ok
+
     async def _shutdown(self) -> None:
         self.notify.stopping()
+        self.save_calibration("shutdown")
         for tr in self.transports.values():
             try:
                 await tr.close()
@@ -541,6 +565,10 @@ class App:
             "paths": [str(p) for p in self.recorder.paths], "records": self.recorder.records,
             "write_errors": self.recorder.write_errors}
         s["sd_notify"] = {"sent": self.notify.sent, "errors": self.notify.errors}
+        c = self.calibration
+        s["calibration"] = None if c is None else {
+            "path": str(c.path), "loaded": c.loaded is not None, "rejected": c.rejected,
+            "saves": c.saves, "save_errors": c.save_errors}
         s["kernel_rx_stamp_fallbacks"] = {n: c.fallbacks for n, c in self._rx_clocks.items()}
         return s
 
@@ -587,6 +615,8 @@ class App:
         status = _Periodic(h.status_period_s)
         logline = _Periodic(h.log_period_s)
         flush = _Periodic(self.cfg.recorder.flush_period_s)
+        cal = _Periodic(self.cfg.calibration.save_period_s)
+        cal.next_s = self.clock() + self.cfg.calibration.save_period_s
         logline.next_s = self.clock() + h.log_period_s
         self.health_log.update(self.pipeline.codec_counts(), self.clock())
         self.health_status.update(self.pipeline.codec_counts(), self.clock())
@@ -628,6 +658,8 @@ class App:
                          p.latency_summary(), rx or 0, tx or 0)
             if self.recorder is not None and flush.due(now):
                 self.recorder.flush()
+            if self.calibration is not None and cal.due(now):
+                self.save_calibration("periodic")
 
 
 def _udp_socket(tr: UdpTransport) -> socket.socket | None:

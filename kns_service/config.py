@@ -9,6 +9,7 @@ Layout of the file (every key, its type, default, range and unit: ``docs/config.
     [output]      MAVLink outputs to the autopilot
     [health]      health log, systemd status and watchdog, source timeouts
     [recorder]    raw input/output recording for ``kns replay``
+    [calibration] the calibration learnt in flight, kept across restarts (warm start)
     [logging]     log level and format
 
 Everything is checked at load time: unknown keys, wrong types and out-of-range values
@@ -242,6 +243,19 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """The calibration learnt in flight (biases, GNSS and RVS latencies, RVS misalignment
+    and scale) kept in a file across restarts: a warm start (kns_service/calibration_store.py)."""
+
+    path: str = param("", doc="calibration file (written atomically, checksummed); empty = off")
+    save_period_s: float = param(60.0, min=0.1, max=86400.0, unit="s",
+                                 doc="period of the saves while the filter has GNSS "
+                                     "(monotonic); also saved at a clean shutdown")
+    vehicle_id: str = param("", doc="names the vehicle: a file saved under another id is "
+                                    "rejected (cold start)")
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     """Log output (stderr; the journal under systemd)."""
 
@@ -260,6 +274,7 @@ class _ConfigFile:
     output: OutputConfig = param(default_factory=OutputConfig)
     health: HealthConfig = param(default_factory=HealthConfig)
     recorder: RecorderConfig = param(default_factory=RecorderConfig)
+    calibration: CalibrationConfig = param(default_factory=CalibrationConfig)
     logging: LoggingConfig = param(default_factory=LoggingConfig)
 
 
@@ -273,6 +288,7 @@ class DaemonConfig:
     output: OutputConfig = OutputConfig()
     health: HealthConfig = HealthConfig()
     recorder: RecorderConfig = RecorderConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
     logging: LoggingConfig = LoggingConfig()
     toml_text: str = dataclasses.field(default="", compare=False, repr=False)
     source: str = dataclasses.field(default="", compare=False)
@@ -355,7 +371,8 @@ def parse_config(data: dict, *, text: str = "", source: str = "") -> DaemonConfi
     f = build(_ConfigFile, data)
     _cross_check(f)
     return DaemonConfig(inputs=f.input, fusion=f.fusion, timing=f.timing, output=f.output,
-                        health=f.health, recorder=f.recorder, logging=f.logging,
+                        health=f.health, recorder=f.recorder, calibration=f.calibration,
+                        logging=f.logging,
                         toml_text=text, source=source)
 
 

@@ -17,6 +17,7 @@ from .aiding.rvs_control import RvsControl
 from .aiding.terrain import FlatTerrain, GridTerrain
 from .configschema import param
 from .modes import ModeConfig, ModeController
+from .nav import calibration
 from .nav.alignment import gyrocompass, level
 from .nav.attitude import euler_to_quat, quat_to_euler
 from .nav.filter import FilterConfig, NavFilter
@@ -117,8 +118,12 @@ class _AlignWindow:
 class FusionCore:
     """INS + Kalman filter + mode logic for one vehicle."""
 
-    def __init__(self, cfg: FusionConfig):
+    def __init__(self, cfg: FusionConfig, prior: dict | None = None):
+        """``prior``: a stored calibration (:mod:`kns_service.nav.calibration`) set into
+        the filter at alignment (a warm start); None: the configured priors."""
         self.cfg = cfg
+        self.prior = prior
+        self.warm_started: list[str] = []
         self.modes = ModeController(cfg.modes)
         self.filter: NavFilter | None = None
         self.gnss: GnssControl | None = None
@@ -251,6 +256,9 @@ class FusionCore:
             sigma = np.pi if a.heading_source == "gnss" else np.radians(a.heading_sigma_deg)
             fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
+        if self.prior:
+            self.warm_started = calibration.apply(self.filter, self.prior)
+            how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"
         self.gnss = GnssControl(fcfg, 1, heading_unknown=a.heading_source == "gnss")
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         self.modes.aligned(t_s, how)

@@ -152,8 +152,9 @@ async def _sample_rss(pid: int, period_s: float, out: list, cpu: list) -> None:
 
 def fly(scenario, workdir: Path, *, speedup: float, hold_s: float, faults=(), seed: int = 2,
         overrides: dict | None = None, timeout_s: float = 120.0, rss_period_s: float = 0.0,
-        emulator_cls=Emulator, **emu_kwargs) -> FlightResult:
-    """Fly ``scenario`` with the daemon; the proxy is put in when a fault needs it."""
+        stop_signal: int = signal.SIGTERM, emulator_cls=Emulator, **emu_kwargs) -> FlightResult:
+    """Fly ``scenario`` with the daemon; the proxy is put in when a fault needs it. The
+    daemon is stopped with ``stop_signal`` after the flight (SIGKILL: a crash)."""
     ports = {k: free_udp_port() for k in LOOPBACK_PORTS}
     daemon = DaemonProcess(workdir, loopback_config(ports, overrides))
     proxy_faults = tuple(f for f in faults if f.where == "proxy")
@@ -190,6 +191,6 @@ def fly(scenario, workdir: Path, *, speedup: float, hold_s: float, faults=(), se
     try:
         emu, proxy, report = asyncio.run(main())
     finally:
-        rc = daemon.stop()
+        rc = daemon.stop(stop_signal)
     return FlightResult(report=report, stats=daemon.stats(), log=daemon.log(), returncode=rc,
                         emulator=emu, proxy=proxy, rss_mb=rss, cpu_s=cpu[0] if cpu else None)

@@ -100,8 +100,9 @@ class GnssControl:
             filt.reset_states("psi", 2, sig, aligned)
             if "tau_gnss" in L:
                 # what the latency state learnt with a wrong heading is not to be trusted
-                filt.est.tau_gnss_s[aligned] = cfg.gnss_vel_latency_s
-                filt.reset_states("tau_gnss", 0, cfg.initial.tau_gnss_s, aligned)
+                tau_s, sigma_s = filt.tau_gnss_prior
+                filt.est.tau_gnss_s[aligned] = tau_s
+                filt.reset_states("tau_gnss", 0, sigma_s, aligned)
         c, sn = np.cos(-d_psi), np.sin(-d_psi)               # the INS acceleration, turned
         a_n = np.stack([c * a_n[:, 0] - sn * a_n[:, 1], sn * a_n[:, 0] + c * a_n[:, 1],
                         a_n[:, 2]], axis=-1)

@@ -131,6 +131,9 @@ class NavFilter:
                                    {"gamma": np.zeros((B, 3)),
                                     "tau_rvs": np.full((B, 1), cfg.doppler.latency_s),
                                     "k_rvs": np.zeros((B, 1))})
+        # what the GNSS latency is reset to at an in-motion heading alignment (value s,
+        # sigma s): the configured nominal, or a stored calibration (nav.calibration)
+        self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
         self._feedback_idx = self.layout.feedback_indices()
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
         self._static_phi = {}                 # interval -> constant transition
