@@ -116,7 +116,7 @@ def make_codec(inp: InputConfig):
         mcfg = MavlinkConfig(
             allowed_systems=frozenset(m.allowed_systems) or None,
             allowed_components=frozenset(m.allowed_components) or None,
-            signing_key=bytes.fromhex(m.signing_key_hex) if m.signing_key_hex else None,
+            signing_key=m.signing_key(),
             require_signing=m.require_signing,
             raw_imu_scale=RawImuScale(m.raw_imu_accel_mps2_per_lsb, m.raw_imu_gyro_radps_per_lsb),
             geoid_undulation_m=m.geoid_undulation_m)
@@ -126,6 +126,23 @@ def make_codec(inp: InputConfig):
     if inp.protocol == "ubx":
         return UbxCodec(inp.name, limits=limits)
     return NmeaCodec(inp.name, config=NmeaConfig(frozenset(inp.nmea_sentences)), limits=limits)
+
+
+MAVLINK_SIGNING_EPOCH_UNIX_S = 1_420_070_400          # 2015-01-01T00:00:00Z
+
+
+def sign_outputs(mav, inp: InputConfig, now_unix_s: float) -> bool:
+    """Sign the frames ``mav`` packs with the signing key of link ``inp`` (if it has one):
+    link id 0, the timestamp started at the MAVLink epoch clock (10 us units since
+    2015-01-01) so that receivers' replay protection accepts it."""
+    key = inp.mavlink.signing_key() if inp.protocol == "mavlink" else None
+    if key is None:
+        return False
+    mav.signing.secret_key = key
+    mav.signing.link_id = 0
+    mav.signing.timestamp = int((now_unix_s - MAVLINK_SIGNING_EPOCH_UNIX_S) * 1e5)
+    mav.signing.sign_outgoing = True
+    return True
 
 
 @dataclass
@@ -167,6 +184,8 @@ class NavPipeline:
         self.core = FusionCore(cfg.fusion, prior=prior)
         self.output = MavlinkOutput(cfg.output, wall_clock=wall_clock)
         self.output_link = cfg.output_link
+        if self.output_link and not cfg.output.mavlink1:
+            sign_outputs(self.output.mav, cfg.input(self.output_link), wall_clock())
         self._send = send or (lambda link, frame, t_s: None)
         self._on_solution = on_solution or (lambda t_s, sol: None)
         self._on_event = on_event or (lambda t_s, kind, text: None)

@@ -60,6 +60,10 @@ class LatencyConfig:
         return getattr(self, kind)
 
 
+def _is_hex_key(text: str) -> bool:
+    return len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text)
+
+
 @dataclass(frozen=True)
 class MavlinkInputConfig:
     """MAVLink link options (drivers.codecs.mavlink.MavlinkConfig)."""
@@ -68,8 +72,13 @@ class MavlinkInputConfig:
                                              doc="accepted sender system ids; empty = any")
     allowed_components: tuple[int, ...] = param((), min=0, max=255,
                                                 doc="accepted sender component ids; empty = any")
-    signing_key_hex: str = param("", doc="MAVLink 2 signing key, 64 hex digits; empty = none")
-    require_signing: bool = param(False, doc="reject unsigned frames (needs signing_key_hex)")
+    signing_key_hex: str = param("", doc="MAVLink 2 signing key, 64 hex digits; empty = none "
+                                         "(prefer signing_key_file)")
+    signing_key_file: str = param("", doc="file holding the MAVLink 2 signing key (64 hex "
+                                          "digits, or the 32 raw bytes); it must not be "
+                                          "readable by group or others (chmod 600)")
+    require_signing: bool = param(False, doc="reject unsigned frames (needs a signing key); "
+                                             "our outputs on this link are signed with it")
     geoid_undulation_m: float = param(0.0, min=-150.0, max=150.0, unit="m",
                                       doc="ellipsoid minus MSL height for MSL-only GNSS heights")
     raw_imu_accel_mps2_per_lsb: float = param(9.80665e-3, min=1e-9, max=10.0, unit="m/s^2",
@@ -79,10 +88,38 @@ class MavlinkInputConfig:
 
     def __post_init__(self):
         key = self.signing_key_hex
-        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+        if key and not _is_hex_key(key):
             raise ValueError("signing_key_hex: expected 64 hex digits (32 bytes)")
-        if self.require_signing and not key:
-            raise ValueError("require_signing = true needs signing_key_hex")
+        if key and self.signing_key_file:
+            raise ValueError("signing_key_hex and signing_key_file: give one of them")
+        if self.require_signing and not (key or self.signing_key_file):
+            raise ValueError("require_signing = true needs signing_key_file (or signing_key_hex)")
+
+    def signing_key(self) -> bytes | None:
+        """The 32-byte signing key, or None. The key file is read here, and refused (a
+        ValueError saying why) when it is missing, malformed, or readable by group or
+        others."""
+        if self.signing_key_hex:
+            return bytes.fromhex(self.signing_key_hex)
+        if not self.signing_key_file:
+            return None
+        p = Path(self.signing_key_file)
+        try:
+            mode = p.stat().st_mode
+            raw = p.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"signing_key_file: cannot read {p}: {exc.strerror}") from None
+        if mode & 0o077:
+            raise ValueError(f"signing_key_file: {p} is readable by group or others (mode "
+                             f"{mode & 0o777:04o}); expected a file only its owner can read "
+                             f"(chmod 600 {p})")
+        text = raw.strip()
+        if len(raw) == 32 and not _is_hex_key(text.decode("latin-1")):
+            return raw
+        if _is_hex_key(text.decode("latin-1")):
+            return bytes.fromhex(text.decode())
+        raise ValueError(f"signing_key_file: {p}: expected 64 hex digits or 32 raw bytes, "
+                         f"got {len(raw)} bytes")
 
 
 @dataclass(frozen=True)
@@ -339,6 +376,12 @@ def _cross_check(f: _ConfigFile) -> None:
                               f"{', '.join(PROTOCOL_KINDS[i.protocol])}, got {bad[0]!r}")
         if len(set(i.fused_kinds)) != len(i.fused_kinds):
             raise ConfigError(f"config key '{base}.kinds': duplicate kind in {list(i.kinds)}")
+        if i.protocol == "mavlink" and i.mavlink.signing_key_file:
+            try:
+                i.mavlink.signing_key()          # checked at start: the daemon refuses to run
+            except ValueError as exc:
+                key, _, why = str(exc).partition(": ")
+                raise ConfigError(f"config key '{base}.mavlink.{key}': {why}") from None
         if i.fc:
             if i.protocol != "mavlink":
                 raise ConfigError(f"config key '{base}.fc': the flight-controller link must use "

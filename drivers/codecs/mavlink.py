@@ -130,6 +130,7 @@ class MavlinkCodec:
         self.counters = counters if counters is not None else Counters()
         self._deframer = _MavlinkDeframer(source, self.counters, mavlink.MAVLink(None), config.signing_key)
         self._seq: dict[tuple[int, int], int] = {}
+        self._last_frame: dict[tuple[int, int], bytes] = {}
         self._signature_ts: dict[tuple[int, int, int], int] = {}
         self._last_t_device_s: dict[str, float] = {}
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float, list[Sample]], None]] = {
@@ -183,9 +184,13 @@ class MavlinkCodec:
         seq = msg.get_seq()
         last = self._seq.get((sysid, compid))
         step = 1 if last is None else (seq - last) & 0xFF
-        if step == 0:                      # the same frame again (a duplicated datagram)
+        frame = bytes(msg.get_msgbuf())
+        if step == 0 and frame == self._last_frame.get((sysid, compid)):
+            # the same frame again (a duplicated datagram); a sender that does not count
+            # its frames repeats the number, not the bytes
             self.counters.reject(self.source, Reason.DUPLICATE)
             return False
+        self._last_frame[(sysid, compid)] = frame
         if step > 0x100 - _LATE_FRAMES:    # just behind the newest: a late (reordered) frame
             self.counters.reject(self.source, Reason.REORDERED)
             # kept, the reorder window puts it in place -- except an IMU rate sample: its

@@ -90,7 +90,7 @@ def test_bad_values_name_the_key_and_the_expected_form(extra, key, expected):
     ('name = "fc"\nurl = "udp:h:1"\nmavlink.allowed_systems = [0]', "input[0].mavlink.allowed_systems[0]",
      "in [1, 255]"),
     ('name = "fc"\nurl = "udp:h:1"\nmavlink.require_signing = true', "input[0].mavlink",
-     "require_signing = true needs signing_key_hex"),
+     "require_signing = true needs signing_key_file"),
     ('name = "fc/x"\nurl = "udp:h:1"', "input[0].name", "without '/'"),
 ])
 def test_bad_inputs_name_the_key(input_table, key, expected):
