@@ -183,6 +183,9 @@ class TimingConfig:
     late_drop_s: float = param(0.5, min=0.0, max=10.0, unit="s",
                                doc="a sample later than this (monotonic s) behind the fusion "
                                    "core is dropped; less late ones are fused at the core's time")
+    late_fuse_max_s: float = param(0.1, min=0.0, max=10.0, unit="s",
+                                   doc="an aiding sample further than this (fusion-timeline s) "
+                                       "behind the core is dropped too, not fused misplaced")
     max_pending: int = param(20000, min=100, max=1000000,
                              doc="samples held in the reorder window at most")
     clock_fit_tau_s: float = param(30.0, min=1.0, max=3600.0, unit="s",

@@ -317,7 +317,10 @@ class TimeAligner:
         t -= src.latency_s[kind]
         if t < self.t_core_s:
             late_mono_s = (self.t_core_s - t) * p.rate
-            if late_mono_s > self.cfg.late_drop_s:
+            # fused at the core's time, a measurement would be misplaced by its lateness
+            # (in a turn a GNSS velocity 0.2 s off is 1 m/s off): beyond late_fuse_max_s
+            # of fusion time it is dropped as well
+            if late_mono_s > self.cfg.late_drop_s or self.t_core_s - t > self.cfg.late_fuse_max_s:
                 self.counters["late_dropped"] += 1
                 self._warn_once(f"late:{sample.source}", "%s: sample %.3f s (monotonic) behind "
                                 "the fusion core: dropped (counted in late_dropped)",

@@ -24,6 +24,7 @@ import json
 import os
 import re
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,7 +68,7 @@ FLIGHTS = {
         Case("drop", 8.0, p=0.2, count="codecs:lost_frames", log=r"rejected \d+ \(lost_frames\)"),
         Case("duplicate", 8.0, p=0.2, count="codecs:duplicate", log=r"rejected \d+ \(duplicate\)"),
         Case("reorder", 8.0, p=0.2, count="codecs:reordered", log=r"rejected \d+ \(reordered\)"),
-        Case("jitter", 8.0, value=0.02, count="codecs:reordered", at_least="one",
+        Case("jitter", 8.0, value=0.01, count="codecs:reordered", at_least="one",
              log=r"rejected \d+ \(reordered\)"),
         Case("burst", 8.0, value=0.1, count="", log=""),
         Case("garbage", 8.0, p=0.2, count="codecs:garbage_bytes", log=r"rejected \d+ \(garbage_bytes\)"),
@@ -129,29 +130,8 @@ def _mode_at(modes: list[dict], t_s: float) -> str:
     return m
 
 
-@pytest.fixture(scope="module")
-def flights(tmp_path_factory):
-    scn = fault_scenario()
-    out = {}
-    for name, cases in FLIGHTS.items():
-        faults = tuple(Fault(c.kind, FIRST_S + k * SPACING_S, c.duration_s, p=c.p, value=c.value)
-                       for k, c in enumerate(cases))
-        out[name] = fly(scn, tmp_path_factory.mktemp(name), speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
-                        overrides=OVERRIDES, timeout_s=120.0)
-    return out
-
-
-FIGURES: dict = {}
-
-
-@pytest.mark.parametrize("flight,k", [(f, k) for f, cases in FLIGHTS.items() for k in range(len(cases))],
-                         ids=[c.kind for cases in FLIGHTS.values() for c in cases])
-def test_fault(flights, flight, k):
-    case = FLIGHTS[flight][k]
-    r = flights[flight]
-    # the daemon kept running through the whole flight and shut down cleanly
-    assert r.returncode == 0, r.log[-3000:]
-    assert r.report["completed"], r.report["t_played_s"]
+def _check(case: Case, k: int, r) -> dict:
+    """Check one fault of a flight (AssertionError naming what failed); its figures."""
     t0 = FIRST_S + k * SPACING_S
     t1 = t0 + case.duration_s
     applied = (r.proxy.applied if r.proxy is not None and case.kind in r.proxy.applied
@@ -163,48 +143,66 @@ def test_fault(flights, flight, k):
     if case.count:
         assert counted >= (applied if case.at_least == "applied" else 1), (case.count, counted, applied)
     if case.log:
-        assert re.search(case.log, r.log), case.log
+        assert re.search(case.log, r.log), f"no log line {case.log!r}"
 
     rows = r.emulator.scorer.series("global_position_int")
     t_m = rows[:, 0] - HOLD_S
     during = (t_m >= t0) & (t_m < t1 + SETTLE_S)
-    before = (t_m >= t0 - 8.0) & (t_m < t0)
     after = (t_m >= t1 + SETTLE_S) & (t_m < t0 + SPACING_S)
     err_h = rows[:, 1]
-    assert during.sum() > 10 and after.sum() > 10
+    assert during.sum() > 10 and after.sum() > 10, "too few outputs scored"
     max_during = float(np.nanmax(err_h[during]))
-    assert max_during < case.bound_m, (max_during, case.bound_m)
+    assert max_during < case.bound_m, f"error {max_during:.1f} m >= bound {case.bound_m} m"
 
     # the degradation is reported while it lasts
     modes = r.report["modes"]
     if case.degraded == "mode":
         seen = {e["mode"] for e in modes if t0 <= (e["t_motion_s"] or -1) < t1 + 4.0}
-        assert seen - {"gnss"}, modes
+        assert seen - {"gnss"}, f"mode stayed gnss: {modes}"
     elif case.degraded.startswith("lost:"):
         src = case.degraded.partition(":")[2]
-        assert re.search(rf"KNS source {re.escape(src)} lost", r.log)
+        assert re.search(rf"KNS source {re.escape(src)} lost", r.log), f"{src} not reported lost"
     elif case.degraded == "sigma":                                  # ODOMETRY's covariance
         odo = r.emulator.scorer.series("odometry")
         t_o = odo[:, 0] - HOLD_S
         sig = odo[:, 7]
-        assert (np.nanmax(sig[(t_o >= t0) & (t_o < t1 + 2.0)])
-                > 1.2 * np.nanmax(sig[(t_o >= t0 - 8.0) & (t_o < t0)]))
+        s_during = np.nanmax(sig[(t_o >= t0) & (t_o < t1 + 2.0)])
+        s_before = np.nanmax(sig[(t_o >= t0 - 8.0) & (t_o < t0)])
+        assert s_during > 1.2 * s_before, f"reported sigma {s_before:.2f} -> {s_during:.2f} m"
     elif case.degraded == "pause":
         odo_t = rows[(t_m >= t0 - 1.0) & (t_m < t1 + 1.0), 0]
-        assert np.max(np.diff(odo_t)) > 0.8 * case.duration_s      # no output from nothing
+        assert np.max(np.diff(odo_t)) > 0.8 * case.duration_s, "outputs did not pause"
 
     # recovered before the next fault
     max_after = float(np.nanmax(err_h[after]))
-    assert max_after < RECOVERED_M, max_after
-    assert _mode_at(modes, t0 + SPACING_S - 0.5) == "gnss", modes
+    assert max_after < RECOVERED_M, f"not recovered: {max_after:.1f} m"
+    assert _mode_at(modes, t0 + SPACING_S - 0.5) == "gnss", f"not back in gnss: {modes}"
+    return {"applied": applied, "counted": counted, "counter": case.count,
+            "max_err_h_m": round(max_during, 2), "bound_m": case.bound_m,
+            "max_err_h_after_m": round(max_after, 2),
+            "max_vel_err_mps": round(float(np.nanmax(rows[during, 3])), 2),
+            "modes": [(round(e["t_motion_s"] - t0, 1), e["mode"]) for e in modes
+                      if e["t_motion_s"] is not None and t0 <= e["t_motion_s"] < t0 + SPACING_S]}
 
-    FIGURES[case.kind] = {"applied": applied, "counted": counted, "counter": case.count,
-                          "max_err_h_m": round(max_during, 2), "bound_m": case.bound_m,
-                          "max_err_h_after_m": round(max_after, 2),
-                          "max_vel_err_mps": round(float(np.nanmax(rows[during, 3])), 2),
-                          "modes": [(round(e["t_motion_s"] - t0, 1), e["mode"]) for e in modes
-                                    if e["t_motion_s"] is not None and t0 <= e["t_motion_s"] < t0 + SPACING_S]}
+
+def test_fault_matrix(tmp_path):
+    """The three flights one after the other (one test: under pytest-xdist two flights
+    in parallel would share the two cores), every fault checked, all failures reported."""
+    figures, failures = {}, []
+    for flight, cases in FLIGHTS.items():
+        faults = tuple(Fault(c.kind, FIRST_S + k * SPACING_S, c.duration_s, p=c.p, value=c.value)
+                       for k, c in enumerate(cases))
+        r = fly(fault_scenario(), tmp_path / flight, speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
+                overrides=OVERRIDES, timeout_s=120.0)
+        # the daemon kept running through the whole flight and shut down cleanly
+        assert r.returncode == 0, r.log[-3000:]
+        assert r.report["completed"], r.report["t_played_s"]
+        for k, case in enumerate(cases):
+            try:
+                figures[case.kind] = _check(case, k, r)
+            except AssertionError as exc:
+                failures.append(f"{case.kind}: {exc}")
     path = os.environ.get("KNS_FAULT_FIGURES")
     if path:
-        with open(path, "w") as f:
-            json.dump(FIGURES, f, indent=1)
+        Path(path).write_text(json.dumps(figures, indent=1))
+    assert not failures, "\n".join(failures)

@@ -61,42 +61,37 @@ def start_and_stop(workdir, over, wait_for: str, timeout_s=30.0) -> str:
     return d.log()
 
 
-@pytest.fixture(scope="module")
-def crashed(tmp_path_factory):
-    work = tmp_path_factory.mktemp("crash")
-    cal = work / "calibration.json"
-    r = fly(scenario(70.0), work / "first", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal),
+def _store(cal, vehicle="kns-test-1") -> CalibrationStore:
+    ports = {k: 1 for k in ("fc", "imu", "rvs", "gnss")}
+    return CalibrationStore(parse_config_text(to_toml(loopback_config(ports, overrides(cal, vehicle)))), time.time)
+
+
+def test_sigkill_then_warm_start(tmp_path):
+    cal = tmp_path / "calibration.json"
+    r = fly(scenario(70.0), tmp_path / "first", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal),
             stop_signal=signal.SIGKILL)
-    return work, cal, r
-
-
-def test_sigkill_leaves_a_good_calibration_file(crashed):
-    work, cal, r = crashed
-    assert r.returncode == -signal.SIGKILL            # really killed: no shutdown, no stats
+    # really killed: no shutdown, no stats file, no shutdown save
+    assert r.returncode == -signal.SIGKILL
     assert r.stats == {} and "calibration saved (shutdown)" not in r.log
     doc = json.loads(cal.read_text())
-    store = CalibrationStore(parse_config_text(to_toml(loopback_config(
-        {k: 1 for k in ("fc", "imu", "rvs", "gnss")}, overrides(cal)))), time.time)
+    store = _store(cal)
     assert doc["identity"] == store.identity and store.load() is not None
-    c = doc["calibration"]
-    assert set(c) >= {"bg", "ba", "tau_gnss", "gamma", "tau_rvs", "k_rvs"}
+    stored = doc["calibration"]
+    assert set(stored) >= {"bg", "ba", "tau_gnss", "gamma", "tau_rvs", "k_rvs"}
     truth_tau = r.emulator.scenario.gnss.vel_latency_s
-    assert abs(c["tau_gnss"]["value"][0] - truth_tau) < 0.05, (c["tau_gnss"], truth_tau)
-    cfg = parse_config_text(to_toml(loopback_config({k: 1 for k in ("fc", "imu", "rvs", "gnss")})))
-    assert c["tau_gnss"]["sigma"][0] < cfg.fusion.filter.initial.tau_gnss_s / 3
-    assert not list(work.glob(".calibration.json.tmp-*"))         # nothing half-written left
+    assert abs(stored["tau_gnss"]["value"][0] - truth_tau) < 0.05, (stored["tau_gnss"], truth_tau)
+    prior_sigma = store_cfg_prior_tau()
+    assert stored["tau_gnss"]["sigma"][0] < prior_sigma / 3
+    assert not list(tmp_path.glob(".calibration.json.tmp-*"))         # nothing half-written left
 
-
-def test_restart_warm_starts_from_the_file(crashed):
-    work, cal, _ = crashed
-    stored = json.loads(cal.read_text())["calibration"]
-    r = fly(scenario(8.0), work / "second", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal))
+    # restarted with the same configuration: warm start, the stored values as priors
+    r = fly(scenario(8.0), tmp_path / "second", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal))
     assert r.returncode == 0, r.log[-2000:]
     assert f"calibration: warm start from {cal}" in r.log
     assert "warm start (bg ba tau_gnss gamma tau_rvs k_rvs)" in r.log      # applied at alignment
     assert r.stats["warm_started"] == ["bg", "ba", "tau_gnss", "gamma", "tau_rvs", "k_rvs"]
     assert r.stats["calibration"]["loaded"] and r.stats["calibration"]["saves"] >= 1
-    # 8 s in the air later the estimates are still those priors, tightly held
+    # 8 s in the air later the estimates are still those priors, as tightly held
     again = json.loads(cal.read_text())["calibration"]
     for block in ("bg", "tau_gnss", "gamma"):
         v0, s0 = np.array(stored[block]["value"]), np.array(stored[block]["sigma"])
@@ -105,18 +100,24 @@ def test_restart_warm_starts_from_the_file(crashed):
         assert np.all(s1 <= s0 * 1.01 + 1e-12), block
 
 
+def store_cfg_prior_tau() -> float:
+    cfg = parse_config_text(to_toml(loopback_config({k: 1 for k in ("fc", "imu", "rvs", "gnss")})))
+    return cfg.fusion.filter.initial.tau_gnss_s
+
+
 @pytest.mark.parametrize("how", ["corrupted", "foreign"])
-def test_bad_file_is_rejected_and_the_daemon_starts_cold(crashed, tmp_path, how):
-    _, cal, _ = crashed
+def test_bad_file_is_rejected_and_the_daemon_starts_cold(tmp_path, how):
     bad = tmp_path / "calibration.json"
-    data = bytearray(cal.read_bytes())
+    assert _store(bad).save({"tau_gnss": {"value": [1.1], "sigma": [0.01]},
+                             "bg": {"value": [1e-6, -2e-6, 3e-7], "sigma": [1e-7] * 3}}, 100.0, "gnss")
     vehicle = "kns-test-1"
     if how == "corrupted":
-        i = data.index(b'"tau_gnss"') + 40                  # a digit of a stored value
-        data[i] = ord("7") if data[i] != ord("7") else ord("3")
+        data = bytearray(bad.read_bytes())
+        i = data.index(b"1.1")                                # a stored value: 1.1 -> 1.7
+        data[i + 2] = ord("7")
+        bad.write_bytes(bytes(data))
     else:
         vehicle = "another-vehicle"
-    bad.write_bytes(bytes(data))
     log = start_and_stop(tmp_path, overrides(bad, vehicle), "warm-up:")
     why = "checksum mismatch (corrupted)" if how == "corrupted" else "belongs to another vehicle"
     assert f"calibration: {bad} rejected: {why}" in log and "cold start" in log
