@@ -28,7 +28,7 @@ def main() -> dict:
     with tempfile.TemporaryDirectory() as d:
         r = fly(long_scenario(motion_s), Path(d), speedup=SPEEDUP, hold_s=HOLD_S,
                 overrides={"fusion": {"alignment": {"static_s": 10.0}}}, timeout_s=WALL_S + 60.0,
-                rss_period_s=0.5)
+                rss_period_s=0.5, duration_s=HOLD_S + motion_s)
     out = {"benchmark": "load: inputs at 10x nominal for 60 s",
            **summarize(r, hold_s=HOLD_S, speedup=SPEEDUP, warmup_wall_s=10.0, window_s=60.0)}
     print(json.dumps(out, indent=1))

@@ -23,7 +23,7 @@ def main() -> dict:
     with tempfile.TemporaryDirectory() as d:
         r = fly(long_scenario(FLIGHT_S), Path(d), speedup=SPEEDUP, hold_s=HOLD_S,
                 overrides={"fusion": {"alignment": {"static_s": 10.0}}, "health": {"log_period_s": 60.0}},
-                timeout_s=FLIGHT_S / SPEEDUP + 120.0, rss_period_s=2.0)
+                timeout_s=FLIGHT_S / SPEEDUP + 120.0, rss_period_s=2.0, duration_s=HOLD_S + FLIGHT_S)
     out = {"benchmark": "soak: 2 h of flight at x20",
            **summarize(r, hold_s=HOLD_S, speedup=SPEEDUP, warmup_wall_s=60.0, window_s=600.0)}
     growth = out["rss_mb"]["growth_after_warmup"]
