@@ -49,10 +49,13 @@ from drivers.codecs.nmea import NmeaCodec, NmeaConfig
 from drivers.codecs.ubx import UbxCodec
 from drivers.samples import TimeSync
 from drivers.transports import TransportClosed, UdpTransport, transport_for_url
-from drivers.validation import Limits
+from drivers.counters import Reason
+from drivers.validation import Limits, StuckDetector
 
 from .autopilot import AutopilotLink, daemon_plan, describe
+from .calibration_store import CalibrationStore
 from .config import DaemonConfig, InputConfig
+from .nav import calibration as nav_calibration
 from .fusion import FusionCore
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
 from .mavlink_out import MavlinkOutput, sigma_h_v
@@ -120,7 +123,7 @@ def make_codec(inp: InputConfig):
         mcfg = MavlinkConfig(
             allowed_systems=frozenset(m.allowed_systems) or None,
             allowed_components=frozenset(m.allowed_components) or None,
-            signing_key=bytes.fromhex(m.signing_key_hex) if m.signing_key_hex else None,
+            signing_key=m.signing_key(),
             require_signing=m.require_signing,
             raw_imu_scale=RawImuScale(m.raw_imu_accel_mps2_per_lsb, m.raw_imu_gyro_radps_per_lsb),
             geoid_undulation_m=m.geoid_undulation_m)
@@ -130,6 +133,23 @@ def make_codec(inp: InputConfig):
     if inp.protocol == "ubx":
         return UbxCodec(inp.name, limits=limits)
     return NmeaCodec(inp.name, config=NmeaConfig(frozenset(inp.nmea_sentences)), limits=limits)
+
+
+MAVLINK_SIGNING_EPOCH_UNIX_S = 1_420_070_400          # 2015-01-01T00:00:00Z
+
+
+def sign_outputs(mav, inp: InputConfig, now_unix_s: float) -> bool:
+    """Sign the frames ``mav`` packs with the signing key of link ``inp`` (if it has one):
+    link id 0, the timestamp started at the MAVLink epoch clock (10 us units since
+    2015-01-01) so that receivers' replay protection accepts it."""
+    key = inp.mavlink.signing_key() if inp.protocol == "mavlink" else None
+    if key is None:
+        return False
+    mav.signing.secret_key = key
+    mav.signing.link_id = 0
+    mav.signing.timestamp = int((now_unix_s - MAVLINK_SIGNING_EPOCH_UNIX_S) * 1e5)
+    mav.signing.sign_outgoing = True
+    return True
 
 
 @dataclass
@@ -151,7 +171,8 @@ class NavPipeline:
 
     ``send(link, frame, t_s)`` takes every output frame; ``on_solution(t_s, sol)`` every
     solution behind an output instant (the predicted one the outputs are built from);
-    ``on_event(t_s, kind, text)`` mode changes and faults. ``clock`` (monotonic s) is read
+    ``on_event(t_s, kind, text)`` mode changes and faults; ``prior`` a stored calibration
+    for a warm start (kns_service.calibration_store). ``clock`` (monotonic s) is read
     only to measure the latency of the outputs and to stamp TIMESYNC answers; without it
     (replay) the receive time stands in. ``wall_clock`` dates GPS_INPUT only.
     """
@@ -159,7 +180,7 @@ class NavPipeline:
     def __init__(self, cfg: DaemonConfig, *, send: Send | None = None,
                  on_solution: Callable | None = None, on_event: Callable | None = None,
                  clock: Callable[[], float] | None = None,
-                 wall_clock: Callable[[], float] = time.time) -> None:
+                 wall_clock: Callable[[], float] = time.time, prior: dict | None = None) -> None:
         self.cfg = cfg
         self.links = {i.name: Link(i, make_codec(i), frozenset(i.fused_kinds)) for i in cfg.inputs}
         timing = {i.name: SourceTiming(i.clock_domain, i.timestamps == "receive",
@@ -167,9 +188,11 @@ class NavPipeline:
                                                                         "doppler")})
                   for i in cfg.inputs}
         self.aligner = TimeAligner(cfg.timing, timing)
-        self.core = FusionCore(cfg.fusion)
+        self.core = FusionCore(cfg.fusion, prior=prior)
         self.output = MavlinkOutput(cfg.output, wall_clock=wall_clock)
         self.output_link = cfg.output_link
+        if self.output_link and not cfg.output.mavlink1:
+            sign_outputs(self.output.mav, cfg.input(self.output_link), wall_clock())
         self._send = send or (lambda link, frame, t_s: None)
         self._on_solution = on_solution or (lambda t_s, sol: None)
         self._on_event = on_event or (lambda t_s, kind, text: None)
@@ -179,6 +202,7 @@ class NavPipeline:
         self.counters = {"chunks": 0, "samples": 0, "kind_filtered": 0, "output_instants": 0,
                          "timesync_answered": 0, "timesync_replies": 0}
         self.last_solution = None
+        self.stuck = StuckDetector()
 
     # --- the fusion loop ------------------------------------------------------------------
     def on_chunk(self, link: str, data: bytes, t_rx_s: float) -> None:
@@ -196,6 +220,9 @@ class NavPipeline:
                 continue
             if KIND_OF[type(s).__name__] not in L.kinds:
                 self.counters["kind_filtered"] += 1
+                continue
+            if self.stuck.stuck(s):
+                L.codec.counters.reject(s.source, Reason.STUCK)
                 continue
             if aligner.add(link, s) == "primary":
                 primary = True
@@ -296,6 +323,11 @@ class NavPipeline:
             out.update(L.codec.counters.as_dict())
         return out
 
+    def gate_counts(self) -> dict[str, int]:
+        """The filter's measurement updates and innovation-gate rejections, per measurement."""
+        f = self.core.filter
+        return {} if f is None else {k: int(v[0]) for k, v in f.counters.items()}
+
     def latency_summary(self) -> dict[str, float]:
         """Median, p99 and max of IMU arrival -> ODOMETRY built and sent, ms."""
         if not self.latencies_s:
@@ -321,6 +353,8 @@ class NavPipeline:
                 "clocks": {n: m.summary() for n, m in self.aligner.domains.items()},
                 "timesync": {n: vars(e) for n, e in self.aligner.timesync.items()},
                 "core": {k: int(v) for k, v in self.core.counters.items()},
+                "gate": self.gate_counts(),
+                "warm_started": list(self.core.warm_started),
                 "modes": [(float(t.t_s), t.old, t.new, t.reason)
                           for t in self.core.modes.transitions],
                 "outputs": {"sent": dict(self.output.counters.sent),
@@ -373,9 +407,14 @@ class App:
                                      config_text=self.cfg.toml_text,
                                      config_source=self.cfg.source, wall_clock=self.wall_clock,
                                      version=_version())
+        self.calibration = None
+        prior = None
+        if self.cfg.calibration.path:
+            self.calibration = CalibrationStore(self.cfg, self.wall_clock)
+            prior = self.calibration.load()
         self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
                                     on_event=self._on_event, clock=self.clock,
-                                    wall_clock=self.wall_clock)
+                                    wall_clock=self.wall_clock, prior=prior)
         self._autopilot_wake = asyncio.Event()
         self.autopilot = self._autopilot_link()
         self._rx_clocks: dict[str, KernelReceiveClock] = {}
@@ -544,8 +583,23 @@ class App:
         log.info("shutting down: %s", self._stop_reason or "stop requested")
         raise _Stop
 
+    def save_calibration(self, why: str) -> bool:
+        """Save the calibration learnt so far, once the filter has had GNSS (else what it
+        holds is only the configured prior)."""
+        core = self.pipeline.core
+        if self.calibration is None or core.filter is None or core.gnss is None \
+                or not bool(core.gnss.acquired[0]):
+            return False
+        ok = self.calibration.save(nav_calibration.extract(core.filter), core.filter.t_s,
+                                   core.modes.mode)
+        if ok:
+            log.log(logging.INFO if why == "shutdown" else logging.DEBUG,
+                    "calibration saved (%s) to %s", why, self.calibration.path)
+        return ok
+
     async def _shutdown(self) -> None:
         self.notify.stopping()
+        self.save_calibration("shutdown")
         for tr in self.transports.values():
             try:
                 await tr.close()
@@ -572,6 +626,10 @@ class App:
             "paths": [str(p) for p in self.recorder.paths], "records": self.recorder.records,
             "write_errors": self.recorder.write_errors}
         s["sd_notify"] = {"sent": self.notify.sent, "errors": self.notify.errors}
+        c = self.calibration
+        s["calibration"] = None if c is None else {
+            "path": str(c.path), "loaded": c.loaded is not None, "rejected": c.rejected,
+            "saves": c.saves, "save_errors": c.save_errors}
         s["kernel_rx_stamp_fallbacks"] = {n: c.fallbacks for n, c in self._rx_clocks.items()}
         s["autopilot"] = None if self.autopilot is None else self.autopilot.stats()
         return s
@@ -631,6 +689,8 @@ class App:
         status = _Periodic(h.status_period_s)
         logline = _Periodic(h.log_period_s)
         flush = _Periodic(self.cfg.recorder.flush_period_s)
+        cal = _Periodic(self.cfg.calibration.save_period_s)
+        cal.next_s = self.clock() + self.cfg.calibration.save_period_s
         logline.next_s = self.clock() + h.log_period_s
         self.health_log.update(self.pipeline.codec_counts(), self.clock())
         self.health_status.update(self.pipeline.codec_counts(), self.clock())
@@ -673,6 +733,8 @@ class App:
                          self.autopilot.summary() if self.autopilot else "none")
             if self.recorder is not None and flush.due(now):
                 self.recorder.flush()
+            if self.calibration is not None and cal.due(now):
+                self.save_calibration("periodic")
 
 
 def _udp_socket(tr: UdpTransport) -> socket.socket | None:

@@ -11,6 +11,7 @@ Layout of the file (every key, its type, default, range and unit: ``docs/config.
                   the origin (kns_service.autopilot)
     [health]      health log, systemd status and watchdog, source timeouts
     [recorder]    raw input/output recording for ``kns replay``
+    [calibration] the calibration learnt in flight, kept across restarts (warm start)
     [logging]     log level and format
 
 Everything is checked at load time: unknown keys, wrong types and out-of-range values
@@ -62,6 +63,10 @@ class LatencyConfig:
         return getattr(self, kind)
 
 
+def _is_hex_key(text: str) -> bool:
+    return len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text)
+
+
 @dataclass(frozen=True)
 class MavlinkInputConfig:
     """MAVLink link options (drivers.codecs.mavlink.MavlinkConfig)."""
@@ -70,8 +75,13 @@ class MavlinkInputConfig:
                                              doc="accepted sender system ids; empty = any")
     allowed_components: tuple[int, ...] = param((), min=0, max=255,
                                                 doc="accepted sender component ids; empty = any")
-    signing_key_hex: str = param("", doc="MAVLink 2 signing key, 64 hex digits; empty = none")
-    require_signing: bool = param(False, doc="reject unsigned frames (needs signing_key_hex)")
+    signing_key_hex: str = param("", doc="MAVLink 2 signing key, 64 hex digits; empty = none "
+                                         "(prefer signing_key_file)")
+    signing_key_file: str = param("", doc="file holding the MAVLink 2 signing key (64 hex "
+                                          "digits, or the 32 raw bytes); it must not be "
+                                          "readable by group or others (chmod 600)")
+    require_signing: bool = param(False, doc="reject unsigned frames (needs a signing key); "
+                                             "our outputs on this link are signed with it")
     geoid_undulation_m: float = param(0.0, min=-150.0, max=150.0, unit="m",
                                       doc="ellipsoid minus MSL height for MSL-only GNSS heights")
     raw_imu_accel_mps2_per_lsb: float = param(9.80665e-3, min=1e-9, max=10.0, unit="m/s^2",
@@ -81,10 +91,38 @@ class MavlinkInputConfig:
 
     def __post_init__(self):
         key = self.signing_key_hex
-        if key and (len(key) != 64 or any(c not in "0123456789abcdefABCDEF" for c in key)):
+        if key and not _is_hex_key(key):
             raise ValueError("signing_key_hex: expected 64 hex digits (32 bytes)")
-        if self.require_signing and not key:
-            raise ValueError("require_signing = true needs signing_key_hex")
+        if key and self.signing_key_file:
+            raise ValueError("signing_key_hex and signing_key_file: give one of them")
+        if self.require_signing and not (key or self.signing_key_file):
+            raise ValueError("require_signing = true needs signing_key_file (or signing_key_hex)")
+
+    def signing_key(self) -> bytes | None:
+        """The 32-byte signing key, or None. The key file is read here, and refused (a
+        ValueError saying why) when it is missing, malformed, or readable by group or
+        others."""
+        if self.signing_key_hex:
+            return bytes.fromhex(self.signing_key_hex)
+        if not self.signing_key_file:
+            return None
+        p = Path(self.signing_key_file)
+        try:
+            mode = p.stat().st_mode
+            raw = p.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"signing_key_file: cannot read {p}: {exc.strerror}") from None
+        if mode & 0o077:
+            raise ValueError(f"signing_key_file: {p} is readable by group or others (mode "
+                             f"{mode & 0o777:04o}); expected a file only its owner can read "
+                             f"(chmod 600 {p})")
+        text = raw.strip()
+        if len(raw) == 32 and not _is_hex_key(text.decode("latin-1")):
+            return raw
+        if _is_hex_key(text.decode("latin-1")):
+            return bytes.fromhex(text.decode())
+        raise ValueError(f"signing_key_file: {p}: expected 64 hex digits or 32 raw bytes, "
+                         f"got {len(raw)} bytes")
 
 
 @dataclass(frozen=True)
@@ -148,6 +186,9 @@ class TimingConfig:
     late_drop_s: float = param(0.5, min=0.0, max=10.0, unit="s",
                                doc="a sample later than this (monotonic s) behind the fusion "
                                    "core is dropped; less late ones are fused at the core's time")
+    late_fuse_max_s: float = param(0.1, min=0.0, max=10.0, unit="s",
+                                   doc="an aiding sample further than this (fusion-timeline s) "
+                                       "behind the core is dropped too, not fused misplaced")
     max_pending: int = param(20000, min=100, max=1000000,
                              doc="samples held in the reorder window at most")
     clock_fit_tau_s: float = param(30.0, min=1.0, max=3600.0, unit="s",
@@ -249,6 +290,19 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """The calibration learnt in flight (biases, GNSS and RVS latencies, RVS misalignment
+    and scale) kept in a file across restarts: a warm start (kns_service/calibration_store.py)."""
+
+    path: str = param("", doc="calibration file (written atomically, checksummed); empty = off")
+    save_period_s: float = param(60.0, min=0.1, max=86400.0, unit="s",
+                                 doc="period of the saves while the filter has GNSS "
+                                     "(monotonic); also saved at a clean shutdown")
+    vehicle_id: str = param("", doc="names the vehicle: a file saved under another id is "
+                                    "rejected (cold start)")
+
+
+@dataclass(frozen=True)
 class LoggingConfig:
     """Log output (stderr; the journal under systemd)."""
 
@@ -268,6 +322,7 @@ class _ConfigFile:
     autopilot: AutopilotConfig = param(default_factory=AutopilotConfig)
     health: HealthConfig = param(default_factory=HealthConfig)
     recorder: RecorderConfig = param(default_factory=RecorderConfig)
+    calibration: CalibrationConfig = param(default_factory=CalibrationConfig)
     logging: LoggingConfig = param(default_factory=LoggingConfig)
 
 
@@ -282,6 +337,7 @@ class DaemonConfig:
     autopilot: AutopilotConfig = AutopilotConfig()
     health: HealthConfig = HealthConfig()
     recorder: RecorderConfig = RecorderConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
     logging: LoggingConfig = LoggingConfig()
     toml_text: str = dataclasses.field(default="", compare=False, repr=False)
     source: str = dataclasses.field(default="", compare=False)
@@ -332,6 +388,12 @@ def _cross_check(f: _ConfigFile) -> None:
                               f"{', '.join(PROTOCOL_KINDS[i.protocol])}, got {bad[0]!r}")
         if len(set(i.fused_kinds)) != len(i.fused_kinds):
             raise ConfigError(f"config key '{base}.kinds': duplicate kind in {list(i.kinds)}")
+        if i.protocol == "mavlink" and i.mavlink.signing_key_file:
+            try:
+                i.mavlink.signing_key()          # checked at start: the daemon refuses to run
+            except ValueError as exc:
+                key, _, why = str(exc).partition(": ")
+                raise ConfigError(f"config key '{base}.mavlink.{key}': {why}") from None
         if i.fc:
             if i.protocol != "mavlink":
                 raise ConfigError(f"config key '{base}.fc': the flight-controller link must use "
@@ -367,6 +429,7 @@ def parse_config(data: dict, *, text: str = "", source: str = "") -> DaemonConfi
     output = apply_profile(f.autopilot, f.output, explicit)
     return DaemonConfig(inputs=f.input, fusion=f.fusion, timing=f.timing, output=output,
                         autopilot=f.autopilot, health=f.health, recorder=f.recorder,
+                        calibration=f.calibration,
                         logging=f.logging,
                         toml_text=text, source=source)
 

@@ -59,6 +59,7 @@ from drivers.codecs.ubx import encode_nav_pvt
 from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 from drivers.transports import Transport, transport_for_url
 
+from .faults import SUPPRESSED, SampleFaults
 from .scenario import Outage, Scenario
 from .scoring import Scorer, write_json, write_plot
 from .stream import SimulatedFlight
@@ -74,6 +75,7 @@ GPS_EPOCH_UNIX_S = 315_964_800          # 1980-01-06T00:00:00Z in Unix seconds
 GPS_MINUS_UTC_S = 18                    # leap seconds, GPS - UTC, since 2017-01-01
 WEEK_S = 604_800
 _IMU, _GNSS, _RVS = 0, 1, 2             # event kinds of the flight
+_DEVICE = {_IMU: "imu", _GNSS: "gnss", _RVS: "rvs"}
 _HIGHRES_IMU_ACC_GYRO = 0x3F
 _DISTANCE_MIN_CM = 20
 _DISTANCE_MAX_CM = 65_000               # u16 cm: the radar height beyond 650 m is out of range
@@ -160,6 +162,7 @@ class EmulatorConfig:
     refuse_streams: tuple[str, ...] = ()        # SET_MESSAGE_INTERVAL for these: DENIED
     reboot_at_s: float | None = None            # simulated s from the start of play: reboot once
     reboot_gap_s: float = 5.0                   # FC s of silence of a reboot
+    faults: tuple = ()                          # sim_link.faults.Fault: field-level ones applied here
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
@@ -412,6 +415,7 @@ class Emulator:
         self.reboots: list[dict] = []
         self._rebooting_until_fc = -math.inf
         self._boot_fc_s = 0.0                    # FC clock at the latest (simulated) boot
+        self.faults = SampleFaults(cfg.faults, seed=cfg.seed) if cfg.faults else None
 
     # --- streams ------------------------------------------------------------------
     def _make_streams(self) -> dict[int, Stream]:
@@ -491,8 +495,19 @@ class Emulator:
         log.info("emulator: flight controller reboot at t=%s s (%.1f s of silence)",
                  "-" if t_s is None else f"{t_s:.1f}", self.cfg.reboot_gap_s)
 
+    def motion_time_s(self) -> float | None:
+        """Simulated time now, s from the start of motion (None before the flight)."""
+        if self._mono_flight0 is None:
+            return None
+        return (self._clock() - self._mono_flight0) * self.cfg.speedup - self.hold_s
+
     def _emit(self, t_s: float, kind: int, payload) -> None:
         fc_s = self._fc_flight0_s + t_s
+        if self.faults is not None:                     # field-level faults (sim_link.faults)
+            payload, stamp_s = self.faults.apply(t_s - self.hold_s, _DEVICE[kind], payload)
+            if payload is SUPPRESSED:
+                return
+            fc_s += stamp_s
         if kind == _IMU:
             self._device_counts["imu"] += 1
             if self.cfg.protocol == "mavlink":

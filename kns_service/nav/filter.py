@@ -134,6 +134,9 @@ class NavFilter:
                                    {"gamma": np.zeros((B, 3)),
                                     "tau_rvs": np.full((B, 1), cfg.doppler.latency_s),
                                     "k_rvs": np.zeros((B, 1))})
+        # what the GNSS latency is reset to at an in-motion heading alignment (value s,
+        # sigma s): the configured nominal, or a stored calibration (nav.calibration)
+        self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
         self._feedback_idx = self.layout.feedback_indices()
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
         self._static_phi = {}                 # interval -> constant transition
@@ -346,6 +349,14 @@ class NavFilter:
             if name in L:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
         x[:, self._feedback_idx] = 0.0
+
+    def inflate(self, block: str, sigma) -> None:
+        """Add sigma^2 (per state of ``block``, in the block's unit) to the variances of
+        ``block`` in every realization: uncertainty the model did not see accrue (e.g. an
+        IMU gap bridged by holding the rates)."""
+        sl = self.layout[block]
+        idx = np.arange(sl.start, sl.stop)
+        self.P[:, idx, idx] += np.broadcast_to(np.asarray(sigma, float) ** 2, idx.shape)
 
     def reset_states(self, block: str, index: int, sigma, mask) -> None:
         """Set one state's variance to sigma^2 (per realization) and clear its
