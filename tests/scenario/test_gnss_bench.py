@@ -57,3 +57,20 @@ def test_gate_rejects_a_50m_gnss_jump_and_counts_it():
     assert np.all(res.rejected_by["gnss_vel"] == 0)
     i = np.searchsorted(res.t_s, 252.0)
     assert np.abs(res.pos_err_ned_m[i, :, :2]).max() < 5.0      # the jump did not get in
+
+
+@pytest.mark.slow
+def test_datasheet_belief_makes_the_velocity_covariance_consistent(full_short):
+    """With the IMU datasheet (in-run drift apart from the turn-on bias) the velocity
+    NEES sits at its 3 degrees of freedom; the generic belief lets the biases wander far
+    faster than this IMU's and overstates the velocity covariance."""
+    from kns_service.commands.montecarlo import filter_configs
+    scn, res_default, _ = full_short
+    fcfg = filter_configs("full", scn)[0]
+    res = run_batch(scn, fcfg, RUNS, seed=7)
+    w = res.t_s > 200
+    nees_ds = np.nanmean(res.nees["vel"][w])
+    nees_default = np.nanmean(res_default.nees["vel"][w])
+    assert 2.6 < nees_ds < 3.5, nees_ds
+    assert nees_default < 0.95 * nees_ds, (nees_default, nees_ds)
+    np.testing.assert_allclose(np.nanmean(res.nees["pos"][w]), 3.0, rtol=0.25)
