@@ -64,8 +64,10 @@ def gnss_table(res, scn, fcfg, runs, seed, wall_s):
     consistency = {}
     for k in ("pos", "vel", "att"):
         if np.isfinite(res.nees[k][win]).any():
-            frac, lo, hi, _ = nees_fraction_inside(res.nees[k], dof[k], win)
-            consistency[k] = {"fraction_inside_95": frac, "bounds": [lo, hi], "dof": dof[k]}
+            frac, lo, hi, avg = nees_fraction_inside(res.nees[k], dof[k], win)
+            p10, p90 = np.nanpercentile(avg, [10, 90])
+            consistency[k] = {"fraction_inside_95": frac, "bounds": [lo, hi], "dof": dof[k],
+                              "mean": float(np.nanmean(avg)), "p10_p90": [float(p10), float(p90)]}
     return {
         "scenario": scn.name, "config": fcfg.mode, "runs": runs, "seed": seed,
         "wall_s": round(wall_s, 2), "axes": AXES,
@@ -190,7 +192,9 @@ def table_markdown(tables: list[dict]) -> str:
         for k, c in tab.get("consistency_nees", {}).items():
             lines.append(f"NEES {k} ({c['dof']} dof): run-average inside the 95 % bounds "
                          f"[{c['bounds'][0]:.2f}, {c['bounds'][1]:.2f}] for "
-                         f"{100 * c['fraction_inside_95']:.0f} % of the window")
+                         f"{100 * c['fraction_inside_95']:.0f} % of the window; mean "
+                         f"{c['mean']:.2f}, 10-90 % of the window {c['p10_p90'][0]:.2f}-"
+                         f"{c['p10_p90'][1]:.2f}")
         lines.append("")
     return "\n".join(lines)
 

@@ -34,17 +34,26 @@ class ErrorModelConfig:
                                          doc="initial uncertainty (turn-on bias)")
     gyro_bias_tau_s: float = param(3600.0, min=1.0, unit="s")
     gyro_bias_drift_sigma_radps: float | None = param(
-        None, min=0.0, unit="rad/s", doc="in-run drift (first-order Markov, gyro_bias_tau_s); "
-                                         "default: gyro_bias_sigma_radps")
+        None, min=0.0, unit="rad/s",
+        doc="in-run drift (first-order Markov, gyro_bias_tau_s) on top of a constant turn-on "
+            "bias: the bias state then does not decay and takes the drift's short-time PSD "
+            "2 sigma^2 / tau as a random walk; default: the whole bias is one Markov process "
+            "of gyro_bias_sigma_radps")
     accel_bias_sigma_mps2: float = param(3e-3, min=0.0, unit="m/s^2",
                                          doc="initial uncertainty (turn-on bias)")
     accel_bias_tau_s: float = param(3600.0, min=1.0, unit="s")
     accel_bias_drift_sigma_mps2: float | None = param(
-        None, min=0.0, unit="m/s^2", doc="in-run drift (first-order Markov, accel_bias_tau_s); "
-                                         "default: accel_bias_sigma_mps2")
+        None, min=0.0, unit="m/s^2",
+        doc="in-run drift (first-order Markov, accel_bias_tau_s) on top of a constant turn-on "
+            "bias, as for the gyro; default: the whole bias is one Markov process of "
+            "accel_bias_sigma_mps2")
     gyro_rate_psd_s: float = param(5e-8, min=0.0, unit="rad^2/s per (rad/s)^2",
-                                   doc="attitude noise per squared body rate: unmodelled "
-                                       "gyro scale-factor and misalignment errors in turns")
+                                   doc="tilt noise per squared heading rate: unmodelled gyro "
+                                       "misalignment in turns")
+    gyro_scale_rate_psd_s: float = param(5e-8, min=0.0, unit="rad^2/s per (rad/s)^2",
+                                         doc="heading noise per squared heading rate: "
+                                             "unmodelled gyro scale factor and misalignment "
+                                             "(without scale-factor states)")
     gyro_scale_sigma: float = param(1e-4, min=0.0)
     accel_scale_sigma: float = param(3e-4, min=0.0)
     gnss_pos_sys_h_sigma_m: float = param(1.0, min=0.0, unit="m")
@@ -100,10 +109,12 @@ def continuous_F(layout: StateLayout, cfg: ErrorModelConfig, C_nb, f_b, omega_ib
                                                     * (g / r)[:, None])
         if "ba" in layout:
             F[:, dv, layout["ba"]] = C_nb
-            F[:, layout["ba"], layout["ba"]] = -np.eye(3) / cfg.accel_bias_tau_s
+            if cfg.accel_bias_drift_sigma_mps2 is None:
+                F[:, layout["ba"], layout["ba"]] = -np.eye(3) / cfg.accel_bias_tau_s
         if "bg" in layout:
             F[:, psi, layout["bg"]] = -C_nb
-            F[:, layout["bg"], layout["bg"]] = -np.eye(3) / cfg.gyro_bias_tau_s
+            if cfg.gyro_bias_drift_sigma_radps is None:
+                F[:, layout["bg"], layout["bg"]] = -np.eye(3) / cfg.gyro_bias_tau_s
         if "sa" in layout:
             F[:, dv, layout["sa"]] = C_nb * f_b[:, None, :]
         if "sg" in layout:
@@ -125,6 +136,17 @@ def static_transition(layout: StateLayout, cfg: ErrorModelConfig, dt_s: float):
         for a in range(3):
             Phi[s + 2 * a:s + 2 * a + 2, s + 2 * a:s + 2 * a + 2] = blk
     return Phi
+
+
+def rate_attitude_psd(layout: StateLayout, cfg: ErrorModelConfig, C_nb, omega_ib_b):
+    """Attitude noise PSD (B, 3) on the nav axes (rad^2/s) of the unmodelled gyro
+    misalignment and scale factor at the body rate omega_ib_b (B, 3) rad/s. Their errors
+    grow with the angle turned; the roll and pitch of a manoeuvre return to level and
+    cancel, the heading change stays: with w_d the rate about the nav down axis,
+    q = (psd_cross, psd_cross, psd_along) * w_d^2."""
+    w_d = np.einsum("bj,bj->b", C_nb[:, 2, :], omega_ib_b)
+    along = 0.0 if "sg" in layout else cfg.gyro_scale_rate_psd_s
+    return np.array([cfg.gyro_rate_psd_s, cfg.gyro_rate_psd_s, along]) * (w_d * w_d)[:, None]
 
 
 def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):

@@ -17,7 +17,8 @@ from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
 from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
-from .error_model import ErrorModelConfig, continuous_F, noise_psd, static_transition
+from .error_model import (ErrorModelConfig, continuous_F, noise_psd, rate_attitude_psd,
+                          static_transition)
 from .kalman import chi2_gate, discretize, guard_covariance, predict_blocks, update
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
@@ -194,17 +195,17 @@ class NavFilter:
         s = self.ins.state
         f_b = self._acc_dv / T
         w_b = self._acc_dth / T
-        F = continuous_F(self.layout, self.cfg.model, quat_to_dcm(s.q_nb), f_b, w_b,
+        C_nb = quat_to_dcm(s.q_nb)
+        F = continuous_F(self.layout, self.cfg.model, C_nb, f_b, w_b,
                          s.lat_rad, s.h_m, s.v_n_mps)
         Phi, _ = discretize(F, self.q_psd[: self.layout.n_ins], T)
         key = round(T, 4)       # IMU steps jitter by microseconds: 0.1 ms classes suffice
         if key not in self._static_phi:
             self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
         q = self.q_psd
-        if "psi" in self.layout and self.cfg.model.gyro_rate_psd_s > 0.0:
+        if "psi" in self.layout:
             q = np.broadcast_to(q, (self.B, self.layout.n)).copy()
-            q[:, self.layout["psi"]] += (self.cfg.model.gyro_rate_psd_s
-                                         * np.sum(w_b * w_b, axis=-1))[:, None]
+            q[:, self.layout["psi"]] += rate_attitude_psd(self.layout, self.cfg.model, C_nb, w_b)
         self.x, self.P = predict_blocks(self.x, self.P, Phi, self._static_phi[key], q, T)
         self._acc_t = 0.0
         self._acc_dth[:] = 0.0

@@ -41,6 +41,9 @@ from .common import (ARCSEC_RAD, DPH_PSH_RADPS_PSS, DPH_RADPS, DPSH_RADPSS, MG_M
                      MG_PSH_MPS2_PSS, MPS_PSH_MPS_PSS, PPM, check_non_negative)
 
 
+MANOEUVRE_S = 40.0     # a turn: the time over which misalignment and scale errors build up
+
+
 @dataclass(frozen=True)
 class ImuErrorConfig:
     """Truth IMU error levels; every random level is 1 sigma per axis."""
@@ -70,9 +73,12 @@ class ImuErrorConfig:
     def datasheet_belief(self, model: ErrorModelConfig) -> ErrorModelConfig:
         """The filter's sensor belief taken from this datasheet, as an integrator tunes a
         filter for a known IMU: noise densities, turn-on bias (plus the in-run drift) as
-        the initial uncertainty, in-run drift with its correlation time, scale factors.
-        Everything else in ``model`` is kept (the in-run random walks, zero in the shipped
-        scenarios, are not mapped)."""
+        the initial uncertainty, in-run drift with its correlation time, scale factors, and
+        the gyro misalignment and scale factor as attitude noise per heading rate (sigma^2
+        times MANOEUVRE_S: an error proportional to the angle turned, spread as a random
+        walk over one turn; tilt from the misalignment, heading from the scale factor and
+        the misalignment of the banked body axes). Everything else in ``model`` is kept (the in-run random
+        walks, zero in the shipped scenarios, are not mapped)."""
         return replace(
             model,
             vrw_mps_per_sqrt_s=self.accel_vrw_mps_per_sqrth * MPS_PSH_MPS_PSS,
@@ -86,7 +92,10 @@ class ImuErrorConfig:
             accel_bias_drift_sigma_mps2=self.accel_drift_sigma_mg * MG_MPS2,
             accel_bias_tau_s=self.accel_drift_tau_s,
             gyro_scale_sigma=self.gyro_scale_ppm * PPM,
-            accel_scale_sigma=self.accel_scale_ppm * PPM)
+            accel_scale_sigma=self.accel_scale_ppm * PPM,
+            gyro_rate_psd_s=(self.gyro_misalign_arcsec * ARCSEC_RAD) ** 2 * MANOEUVRE_S,
+            gyro_scale_rate_psd_s=((self.gyro_scale_ppm * PPM) ** 2
+                                   + (self.gyro_misalign_arcsec * ARCSEC_RAD) ** 2) * MANOEUVRE_S)
 
 
 class TriadErrors:
