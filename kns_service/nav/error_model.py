@@ -48,13 +48,17 @@ class ErrorModelConfig:
             "bias, as for the gyro; default: the whole bias is one Markov process of "
             "accel_bias_sigma_mps2")
     gyro_rate_psd_s: float = param(5e-8, min=0.0, unit="rad^2/s per (rad/s)^2",
-                                   doc="tilt noise per squared heading rate: unmodelled gyro "
-                                       "misalignment in turns")
+                                   doc="attitude noise about each body axis per squared body "
+                                       "rate about the two others: unmodelled gyro "
+                                       "misalignment (not used with misalignment states)")
     gyro_scale_rate_psd_s: float = param(5e-8, min=0.0, unit="rad^2/s per (rad/s)^2",
-                                         doc="heading noise per squared heading rate: "
-                                             "unmodelled gyro scale factor and misalignment "
-                                             "(without scale-factor states)")
+                                         doc="attitude noise about each body axis per squared "
+                                             "rate about it: unmodelled gyro scale factor "
+                                             "(not used with scale-factor states)")
     gyro_scale_sigma: float = param(1e-4, min=0.0)
+    gyro_misalign_sigma_rad: float = param(1e-4, min=0.0, unit="rad",
+                                           doc="each off-diagonal element of the gyro "
+                                               "sensing matrix (with misalignment states)")
     accel_scale_sigma: float = param(3e-4, min=0.0)
     gnss_pos_sys_h_sigma_m: float = param(1.0, min=0.0, unit="m")
     gnss_pos_sys_v_sigma_m: float = param(6.0, min=0.0, unit="m")
@@ -119,7 +123,29 @@ def continuous_F(layout: StateLayout, cfg: ErrorModelConfig, C_nb, f_b, omega_ib
             F[:, dv, layout["sa"]] = C_nb * f_b[:, None, :]
         if "sg" in layout:
             F[:, psi, layout["sg"]] = -C_nb * omega_ib_b[:, None, :]
+        if "mg" in layout:
+            F[:, psi, layout["mg"]] = -C_nb @ misalignment_rate_jacobian(omega_ib_b)
     return F
+
+
+def misalignment_rate_jacobian(omega_b):
+    """d(N omega)/d(N_xy, N_xz, N_yx, N_yz, N_zx, N_zy), (B, 3, 6), for the off-diagonal
+    sensing-matrix elements N and the body rate omega_b (B, 3)."""
+    J = np.zeros(omega_b.shape[:-1] + (3, 6))
+    wx, wy, wz = omega_b[..., 0], omega_b[..., 1], omega_b[..., 2]
+    J[..., 0, 0], J[..., 0, 1] = wy, wz
+    J[..., 1, 2], J[..., 1, 3] = wx, wz
+    J[..., 2, 4], J[..., 2, 5] = wx, wy
+    return J
+
+
+def misalignment_matrix(m6):
+    """The off-diagonal matrix N (B, 3, 3) of the six elements (B, 6) in the order of
+    :func:`misalignment_rate_jacobian`."""
+    N = np.zeros(m6.shape[:-1] + (3, 3))
+    N[..., 0, 1], N[..., 0, 2], N[..., 1, 0] = m6[..., 0], m6[..., 1], m6[..., 2]
+    N[..., 1, 2], N[..., 2, 0], N[..., 2, 1] = m6[..., 3], m6[..., 4], m6[..., 5]
+    return N
 
 
 def static_transition(layout: StateLayout, cfg: ErrorModelConfig, dt_s: float):
@@ -139,14 +165,15 @@ def static_transition(layout: StateLayout, cfg: ErrorModelConfig, dt_s: float):
 
 
 def rate_attitude_psd(layout: StateLayout, cfg: ErrorModelConfig, C_nb, omega_ib_b):
-    """Attitude noise PSD (B, 3) on the nav axes (rad^2/s) of the unmodelled gyro
-    misalignment and scale factor at the body rate omega_ib_b (B, 3) rad/s. Their errors
-    grow with the angle turned; the roll and pitch of a manoeuvre return to level and
-    cancel, the heading change stays: with w_d the rate about the nav down axis,
-    q = (psd_cross, psd_cross, psd_along) * w_d^2."""
-    w_d = np.einsum("bj,bj->b", C_nb[:, 2, :], omega_ib_b)
+    """Attitude noise PSD (B, 3) on the nav axes (rad^2/s) of the gyro misalignment and
+    scale factor, where they have no states, at the body rate omega_ib_b (B, 3) rad/s: per
+    body axis i, q_i = psd_cross * sum_{j != i} w_j^2 + psd_along * w_i^2, taken to the nav
+    axes as the diagonal of C_nb diag(q) C_bn."""
+    w2 = omega_ib_b * omega_ib_b
+    cross = 0.0 if "mg" in layout else cfg.gyro_rate_psd_s
     along = 0.0 if "sg" in layout else cfg.gyro_scale_rate_psd_s
-    return np.array([cfg.gyro_rate_psd_s, cfg.gyro_rate_psd_s, along]) * (w_d * w_d)[:, None]
+    q_b = cross * (w2.sum(axis=-1, keepdims=True) - w2) + along * w2
+    return np.einsum("bij,bj->bi", C_nb * C_nb, q_b)
 
 
 def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):

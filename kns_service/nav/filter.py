@@ -17,8 +17,8 @@ from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
 from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
-from .error_model import (ErrorModelConfig, continuous_F, noise_psd, rate_attitude_psd,
-                          static_transition)
+from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
+                          rate_attitude_psd, static_transition)
 from .kalman import chi2_gate, discretize, guard_covariance, predict_blocks, update
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
@@ -51,6 +51,8 @@ class FilterConfig:
 
     mode: str = param("full", choices=("paper", "full"))
     scale_factors: bool = param(False, doc="add gyro/accel scale-factor states (full only)")
+    gyro_misalignment: bool = param(False, doc="add the six gyro misalignment states "
+                                               "(full only)")
     cov_rate_hz: float = param(10.0, min=1.0, max=200.0, unit="Hz")
     gate_probability: float = param(0.9999, min=0.5, max=1.0,
                                     doc="chi-square innovation gate; 1 = no gate")
@@ -76,7 +78,8 @@ class FilterConfig:
     def blocks(self) -> tuple[str, ...]:
         if self.mode == "paper":
             return PAPER_BLOCKS + (PAPER_RVS_BLOCKS if self.rvs_states else ())
-        extra = ("sg", "sa") if self.scale_factors else ()
+        extra = (("sg", "sa") if self.scale_factors else ()) + (
+            ("mg",) if self.gyro_misalignment else ())
         rvs = FULL_RVS_BLOCKS if self.rvs_states else ()
         return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs
 
@@ -132,13 +135,14 @@ class NavFilter:
         self.q_psd = noise_psd(self.layout, cfg.model)
         self.est = SensorEstimates(np.zeros((B, 3)), np.zeros((B, 3)), np.zeros((B, 3)),
                                    np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s),
-                                   {"gamma": np.zeros((B, 3)),
+                                   {"mg": np.zeros((B, 6)), "gamma": np.zeros((B, 3)),
                                     "tau_rvs": np.full((B, 1), cfg.doppler.latency_s),
                                     "k_rvs": np.zeros((B, 1))})
         # what the GNSS latency is reset to at an in-motion heading alignment (value s,
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
         self._feedback_idx = self.layout.feedback_indices()
+        self._gyro_N = None               # estimated gyro misalignment matrix, once learnt
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
         self._static_phi = {}                 # interval -> constant transition
         self._acc_t = 0.0
@@ -174,6 +178,7 @@ class NavFilter:
         put("ba", [m.accel_bias_sigma_mps2] * 3)
         put("sg", [m.gyro_scale_sigma] * 3)
         put("sa", [m.accel_scale_sigma] * 3)
+        put("mg", [m.gyro_misalign_sigma_rad] * 6)
         put("tau_gnss", s.tau_gnss_s)
         put("gamma", [s.gamma_rad] * 3)
         put("tau_rvs", s.tau_rvs_s)
@@ -213,9 +218,13 @@ class NavFilter:
 
     # --- INS ----------------------------------------------------------------------
     def compensate(self, dtheta_b_rad, dv_b_mps, dt_s):
-        """Increments corrected with the estimated biases and scale factors."""
+        """Increments corrected with the estimated biases, scale factors and gyro
+        misalignment."""
         e = self.est
-        dth = (dtheta_b_rad - e.gyro_bias_radps * dt_s) / (1.0 + e.gyro_scale)
+        u = dtheta_b_rad - e.gyro_bias_radps * dt_s
+        dth = u / (1.0 + e.gyro_scale)
+        if self._gyro_N is not None:     # (I + N)^-1 ~ I - N: N is of order 1e-4
+            dth = dth - np.einsum("bij,bj->bi", self._gyro_N, u)
         dv = (dv_b_mps - e.accel_bias_mps2 * dt_s) / (1.0 + e.accel_scale)
         return dth, dv
 
@@ -346,9 +355,11 @@ class NavFilter:
             e.accel_scale = e.accel_scale + x[:, L["sa"]]
         if "tau_gnss" in L:
             e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
-        for name in ("gamma", "tau_rvs", "k_rvs"):
+        for name in ("mg", "gamma", "tau_rvs", "k_rvs"):
             if name in L:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
+        if "mg" in L:
+            self._gyro_N = misalignment_matrix(e.extra["mg"])
         x[:, self._feedback_idx] = 0.0
 
     def inflate(self, block: str, sigma) -> None:

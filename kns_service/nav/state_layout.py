@@ -9,6 +9,8 @@ Block names used by the error model and the measurement models:
     bg        residual gyro bias, body (rad/s)                     3
     ba        residual accelerometer bias, body (m/s^2)            3
     sg, sa    residual gyro / accelerometer scale factor (-)       3 each
+    mg        residual gyro misalignment, the off-diagonal elements
+              (xy, xz, yx, yz, zx, zy) of the sensing matrix (rad)  6
     tau_gnss  residual GNSS velocity latency (s)                   1
     gnss_pb   GNSS systematic position error, NED (m)              3
     gnss_pc   GNSS correlated position error, 2nd-order shaping
@@ -20,16 +22,16 @@ Block names used by the error model and the measurement models:
 """
 from __future__ import annotations
 
-BLOCK_SIZES = {"dr": 3, "dv": 3, "dv_h": 2, "psi": 3, "bg": 3, "ba": 3, "sg": 3, "sa": 3,
+BLOCK_SIZES = {"dr": 3, "dv": 3, "dv_h": 2, "psi": 3, "bg": 3, "ba": 3, "sg": 3, "sa": 3, "mg": 6,
                "tau_gnss": 1, "gnss_pb": 3, "gnss_pc": 6, "gnss_vb": 3, "gamma": 3,
                "tau_rvs": 1, "k_rvs": 1}
 
 # Blocks whose dynamics couple through the navigation solution (F varies with it); they
 # come first in a layout. The others have constant dynamics and no coupling to these.
-INS_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa")
+INS_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "mg")
 
 # INS error blocks: fed back into the navigation solution and reset after each update.
-FEEDBACK_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "tau_gnss", "gamma",
+FEEDBACK_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "mg", "tau_gnss", "gamma",
                    "tau_rvs", "k_rvs")
 
 

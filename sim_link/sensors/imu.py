@@ -41,7 +41,7 @@ from .common import (ARCSEC_RAD, DPH_PSH_RADPS_PSS, DPH_RADPS, DPSH_RADPSS, MG_M
                      MG_PSH_MPS2_PSS, MPS_PSH_MPS_PSS, PPM, check_non_negative)
 
 
-MANOEUVRE_S = 40.0     # a turn: the time over which misalignment and scale errors build up
+MANOEUVRE_S = 20.0     # a turn or a roll-in: the time misalignment and scale errors build up over
 
 
 @dataclass(frozen=True)
@@ -74,10 +74,9 @@ class ImuErrorConfig:
         """The filter's sensor belief taken from this datasheet, as an integrator tunes a
         filter for a known IMU: noise densities, turn-on bias (plus the in-run drift) as
         the initial uncertainty, in-run drift with its correlation time, scale factors, and
-        the gyro misalignment and scale factor as attitude noise per heading rate (sigma^2
+        the gyro misalignment and scale factor as attitude noise per body rate (sigma^2
         times MANOEUVRE_S: an error proportional to the angle turned, spread as a random
-        walk over one turn; tilt from the misalignment, heading from the scale factor and
-        the misalignment of the banked body axes). Everything else in ``model`` is kept (the in-run random
+        walk over one manoeuvre), and the misalignment also as the prior of its states. Everything else in ``model`` is kept (the in-run random
         walks, zero in the shipped scenarios, are not mapped)."""
         return replace(
             model,
@@ -94,8 +93,8 @@ class ImuErrorConfig:
             gyro_scale_sigma=self.gyro_scale_ppm * PPM,
             accel_scale_sigma=self.accel_scale_ppm * PPM,
             gyro_rate_psd_s=(self.gyro_misalign_arcsec * ARCSEC_RAD) ** 2 * MANOEUVRE_S,
-            gyro_scale_rate_psd_s=((self.gyro_scale_ppm * PPM) ** 2
-                                   + (self.gyro_misalign_arcsec * ARCSEC_RAD) ** 2) * MANOEUVRE_S)
+            gyro_scale_rate_psd_s=(self.gyro_scale_ppm * PPM) ** 2 * MANOEUVRE_S,
+            gyro_misalign_sigma_rad=self.gyro_misalign_arcsec * ARCSEC_RAD)
 
 
 class TriadErrors:

@@ -6,14 +6,15 @@ import pytest
 from kns_service.aiding.gnss import GnssEpoch, position_measurement, velocity_measurement
 from kns_service.nav import earth
 from kns_service.nav.attitude import attitude_error_psi, quat_mul, quat_to_dcm, rotvec_to_quat
-from kns_service.nav.error_model import ErrorModelConfig, continuous_F
+from kns_service.nav.error_model import ErrorModelConfig, continuous_F, misalignment_matrix
 from kns_service.nav.filter import FilterConfig, NavFilter
 from kns_service.nav.kalman import discretize
 from kns_service.nav.state_layout import StateLayout
 from kns_service.nav.strapdown import NavState, Strapdown
 
-LAYOUT = StateLayout(("dr", "dv", "psi", "bg", "ba", "sg", "sa"))
-EPS = {"dr": 5.0, "dv": 0.05, "psi": 5e-5, "bg": 2e-6, "ba": 2e-3, "sg": 1e-4, "sa": 1e-4}
+LAYOUT = StateLayout(("dr", "dv", "psi", "bg", "ba", "sg", "sa", "mg"))
+EPS = {"dr": 5.0, "dv": 0.05, "psi": 5e-5, "bg": 2e-6, "ba": 2e-3, "sg": 1e-4, "sa": 1e-4,
+       "mg": 1e-4}
 
 
 def _perturbed(state: NavState, block, axis, eps):
@@ -54,7 +55,8 @@ def test_F_matches_mechanization_finite_differences(paper_gnss_trajectory, t0):
     cfg = ErrorModelConfig(gyro_bias_tau_s=1e9, accel_bias_tau_s=1e9)
 
     def run(s0, bias_g=np.zeros(3), bias_a=np.zeros(3), sg=np.zeros(3), sa=np.zeros(3),
-            collect_phi=False):
+            mg=np.zeros(6), collect_phi=False):
+        N = misalignment_matrix(mg)
         sd = Strapdown(s0)
         Phi = np.eye(LAYOUT.n)
         for k in range(len(dth)):
@@ -64,20 +66,20 @@ def test_F_matches_mechanization_finite_differences(paper_gnss_trajectory, t0):
                                  dth[k][None] * rate, np.atleast_1d(s.lat_rad),
                                  np.atleast_1d(s.h_m), s.v_n_mps[None])
                 Phi = discretize(F, np.zeros(LAYOUT.n_ins), 1 / rate)[0][0] @ Phi
-            sd.step(dth[k] * (1 + sg) + bias_g / rate, dv[k] * (1 + sa) + bias_a / rate,
-                    1 / rate)
+            sd.step(dth[k] * (1 + sg) + N @ dth[k] + bias_g / rate,
+                    dv[k] * (1 + sa) + bias_a / rate, 1 / rate)
         return sd.state, Phi
 
     nominal, Phi = run(nom0, collect_phi=True)
     rows = slice(0, 9)
-    for block in ("dr", "dv", "psi", "bg", "ba", "sg", "sa"):
-        for axis in range(3):
+    for block in LAYOUT.blocks:
+        for axis in range(LAYOUT[block].stop - LAYOUT[block].start):
             eps = EPS[block]
-            e = np.zeros(3)
+            e = np.zeros(LAYOUT[block].stop - LAYOUT[block].start)
             e[axis] = eps
             # the residual sensor errors are measured-minus-true: the increments carry them
             kw = {"bg": {"bias_g": e}, "ba": {"bias_a": e}, "sg": {"sg": e},
-                  "sa": {"sa": e}}.get(block, {})
+                  "sa": {"sa": e}, "mg": {"mg": e}}.get(block, {})
             start = nom0 if kw else _perturbed(nom0, block, axis, eps)
             pert, _ = run(start, **kw)
             fd = _errors(pert, nominal) / eps

@@ -416,10 +416,10 @@ def test_datasheet_belief_converts_units_and_separates_drift():
     q = noise_psd(StateLayout(("dr", "dv", "psi", "bg", "ba")), m)
     assert math.isclose(q[12], 2.0 * (0.05e-3 * 9.80665) ** 2 / 600.0)   # drift, not turn-on
     assert m.gnss_vel_sys_sigma_mps == ErrorModelConfig().gnss_vel_sys_sigma_mps
-    # misalignment 20" and scale 50 ppm spread over one 40 s turn
-    assert math.isclose(m.gyro_rate_psd_s, math.radians(20.0 / 3600.0) ** 2 * 40.0)
-    assert math.isclose(m.gyro_scale_rate_psd_s,
-                        (50e-6 ** 2 + math.radians(20.0 / 3600.0) ** 2) * 40.0)
+    # misalignment 20" and scale 50 ppm spread over one 20 s manoeuvre
+    assert math.isclose(m.gyro_rate_psd_s, math.radians(20.0 / 3600.0) ** 2 * 20.0)
+    assert math.isclose(m.gyro_scale_rate_psd_s, 50e-6 ** 2 * 20.0)
+    assert math.isclose(m.gyro_misalign_sigma_rad, math.radians(20.0 / 3600.0))
     # a constant turn-on bias under the drift: the bias states do not decay
     from kns_service.nav.error_model import continuous_F
     L = StateLayout(("dr", "dv", "psi", "bg", "ba"))
