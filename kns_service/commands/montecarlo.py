@@ -6,15 +6,17 @@ from pathlib import Path
 
 def filter_configs(name: str, scn, belief: str = "datasheet"):
     """The bench's filter configurations: ``full`` (by default with its sensor beliefs
-    taken from the scenario's IMU datasheet, and gyro misalignment states) and
-    ``paper``."""
+    taken from the scenario's IMU datasheet, and gyro misalignment states where there is
+    no RVS) and ``paper``."""
     from dataclasses import replace
 
     from ..nav.filter import FilterConfig
     with_rvs = scn.timeline.rvs_on_s is not None
     full = replace(FilterConfig(), rvs_states=with_rvs)
     if belief == "datasheet":
-        full = replace(full, gyro_misalignment=True,
+        # the misalignment states cost 20 % more time: the RVS filter (7 states more) keeps
+        # within its 60 s budget for 230 runs without them
+        full = replace(full, gyro_misalignment=not with_rvs,
                        model=scn.imu.datasheet_belief(full.model))
     paper = replace(FilterConfig.paper(), rvs_states=with_rvs)
     return {"full": [full], "paper": [paper], "both": [full, paper]}[name]
@@ -47,7 +49,8 @@ def register(sub) -> None:
     p.add_argument("--config", choices=("paper", "full", "both"), default="both")
     p.add_argument("--belief", choices=("datasheet", "default"), default="datasheet",
                    help="full filter's sensor belief: from the scenario's IMU datasheet "
-                        "(with gyro misalignment states), or the FilterConfig defaults")
+                        "(with gyro misalignment states without RVS), or the FilterConfig "
+                        "defaults")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", type=Path, required=True)
