@@ -63,7 +63,8 @@ def test_gate_rejects_a_50m_gnss_jump_and_counts_it():
 def test_datasheet_belief_makes_the_velocity_covariance_consistent(full_short):
     """With the IMU datasheet (in-run drift apart from the turn-on bias) the velocity
     NEES sits at its 3 degrees of freedom; the generic belief lets the biases wander far
-    faster than this IMU's and overstates the velocity covariance."""
+    faster than this IMU's and overstates the velocity covariance. Attitude and position
+    stay near 3 too."""
     from kns_service.commands.montecarlo import filter_configs
     scn, res_default, _ = full_short
     fcfg = filter_configs("full", scn)[0]
@@ -74,3 +75,4 @@ def test_datasheet_belief_makes_the_velocity_covariance_consistent(full_short):
     assert 2.6 < nees_ds < 3.5, nees_ds
     assert nees_default < 0.95 * nees_ds, (nees_default, nees_ds)
     np.testing.assert_allclose(np.nanmean(res.nees["pos"][w]), 3.0, rtol=0.25)
+    assert 2.2 < np.nanmean(res.nees["att"][w]) < 3.8      # with the misalignment states
