@@ -379,8 +379,7 @@ class Scorer:
             return
         m = [x for x, k in zip(m, keep) if k]
         t, modes = t[keep], modes[keep]
-        lat = np.radians([x.lat * 1e-7 for x in m])
-        lon = np.radians([x.lon * 1e-7 for x in m])
+        lat, lon = _lat_lon_rad(m)
         h = np.array([x.alt * 1e-3 for x in m])
         v = np.array([[x.vx, x.vy, x.vz] for x in m], dtype=float) * 1e-2
         hdg = np.array([x.hdg for x in m], dtype=float)
@@ -403,8 +402,7 @@ class Scorer:
             return
         m = [x for x, k in zip(m, keep) if k]
         t, modes = t[keep], modes[keep]
-        lat = np.radians([x.lat * 1e-7 for x in m])
-        lon = np.radians([x.lon * 1e-7 for x in m])
+        lat, lon = _lat_lon_rad(m)
         h = np.array([x.alt for x in m], dtype=float)
         v = np.array([[x.vn, x.ve, x.vd] for x in m], dtype=float)
         st = self._truth(t)
@@ -690,3 +688,8 @@ def write_plot(scorer: Scorer, path: Path, *, title: str, t_end_s: float,
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def _lat_lon_rad(msgs):
+    """Latitude and longitude (rad) of MAVLink messages carrying them in degE7."""
+    return (np.radians([x.lat * 1e-7 for x in msgs]), np.radians([x.lon * 1e-7 for x in msgs]))

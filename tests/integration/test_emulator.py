@@ -50,14 +50,34 @@ async def bind(factory):
     return proto
 
 
-class Peer(asyncio.DatagramProtocol):
+class FramesSink(asyncio.DatagramProtocol):
+    """A device port of the daemon: records the datagrams with their receive times."""
+
+    def __init__(self):
+        self.rx: list[tuple[float, bytes]] = []
+        self.transport = None
+
+    def connection_made(self, transport):
+        self.transport = transport
+
+    @property
+    def port(self) -> int:
+        return self.transport.get_extra_info("sockname")[1]
+
+    def datagram_received(self, data, addr):
+        self.rx.append((asyncio.get_running_loop().time(), data))
+
+    def close(self):
+        self.transport.close()
+
+
+class Peer(FramesSink):
     """The daemon's end of the flight-controller link: a UDP socket on an ephemeral port
     that records every datagram with its receive time and answers the last sender."""
 
     def __init__(self):
-        self.rx: list[tuple[float, bytes]] = []
+        super().__init__()
         self.addr = None
-        self.transport = None
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
@@ -67,13 +87,6 @@ class Peer(asyncio.DatagramProtocol):
     @classmethod
     async def open(cls):
         return await bind(cls)
-
-    def connection_made(self, transport):
-        self.transport = transport
-
-    @property
-    def port(self) -> int:
-        return self.transport.get_extra_info("sockname")[1]
 
     def datagram_received(self, data, addr):
         t = asyncio.get_running_loop().time()
@@ -91,27 +104,6 @@ class Peer(asyncio.DatagramProtocol):
 
     def of_type(self, name: str):
         return [(t, m) for t, m in self.decoded if m.get_type() == name]
-
-    def close(self):
-        self.transport.close()
-
-
-class FramesSink(asyncio.DatagramProtocol):
-    """A device port of the daemon: records the datagrams."""
-
-    def __init__(self):
-        self.rx: list[tuple[float, bytes]] = []
-        self.transport = None
-
-    def connection_made(self, transport):
-        self.transport = transport
-
-    @property
-    def port(self) -> int:
-        return self.transport.get_extra_info("sockname")[1]
-
-    def datagram_received(self, data, addr):
-        self.rx.append((asyncio.get_running_loop().time(), data))
 
 
 def run(coro, timeout_s: float = RUN_TIMEOUT_S):
