@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from .nav.attitude import quat_mul, skew
 from .nav.earth import A_M, E2
 
 MODE_NUMBER = {"align": 0, "inertial": 1, "gnss": 2, "rvs": 3}
@@ -105,10 +106,6 @@ def euler_from_psi_jacobian(euler_rad) -> np.ndarray:
                      [cy * tp, sy * tp, 1.0]])
 
 
-def _skew(v) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 UNKNOWN_ANGLE_VAR_RAD2 = math.pi ** 2
 
 
@@ -150,7 +147,7 @@ def velocity_covariance(sol, C_bn: np.ndarray, v_b, rate_sigma_radps: float) -> 
         return out
     pv_b = C_bn @ p_v @ C_bn.T
     if np.isfinite(p_psi).all():
-        S = _skew(v_b) @ C_bn
+        S = skew(v_b) @ C_bn
         pv_b = pv_b + S @ p_psi @ S.T
     out[:3, :3] = pv_b
     out[3:, 3:] = np.eye(3) * rate_sigma_radps ** 2
@@ -240,6 +237,11 @@ class MavlinkOutput:
         return data
 
     # --- solution streams ---------------------------------------------------------------
+    @property
+    def stream_names(self) -> list[str]:
+        """Names of every solution stream, whatever its configured rate."""
+        return list(self._builders)
+
     def due(self, t_mono_s: float) -> list[str]:
         """Names of the solution streams due at ``t_mono_s`` (advances their schedule)."""
         return [name for name, s in self._streams.items() if s.due(t_mono_s)]
@@ -284,7 +286,7 @@ class MavlinkOutput:
         C_bn = C_nb.T
         v_b = C_bn @ np.asarray(sol.v_n_mps)
         pos = self.local_position(sol)
-        q = _qmul(self._q_fn, sol.q_nb)
+        q = quat_mul(self._q_fn, sol.q_nb)
         pose = pose_covariance(sol, self._R_fn)
         vel = velocity_covariance(sol, C_bn, v_b, cfg.angular_rate_sigma_radps)
         w = sol.omega_b_radps
@@ -382,11 +384,3 @@ class MavlinkOutput:
 def _period(rate_hz: float) -> float:
     return 1.0 / rate_hz if rate_hz > 0 else 0.0
 
-
-def _qmul(a, b) -> tuple[float, float, float, float]:
-    a0, a1, a2, a3 = a
-    b0, b1, b2, b3 = b
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
