@@ -50,7 +50,7 @@ from drivers.codecs.ubx import UbxCodec
 from drivers.samples import TimeSync
 from drivers.transports import TransportClosed, UdpTransport, transport_for_url
 from drivers.counters import Reason
-from drivers.validation import Limits, StuckDetector
+from drivers.validation import G0_MPS2, Limits, StuckDetector
 
 from .autopilot import AutopilotLink, daemon_plan, describe
 from .calibration_store import CalibrationStore
@@ -66,6 +66,14 @@ log = logging.getLogger(__name__)
 UDP_RCVBUF_BYTES = 4 << 20
 SIOCGSTAMPNS = 0x8907            # linux: kernel receive time of the last datagram read
 AUTOPILOT_POLL_S = 0.1
+HEALTH_TICK_MAX_S = 0.25         # the health task wakes at least this often (monotonic s)
+# a kernel receive stamp is plausible from this long before the read (s) ...
+KERNEL_STAMP_MAX_AGE_S = 1.0
+# ... to this long after it (s; realtime - monotonic offset read a moment apart)
+KERNEL_STAMP_MAX_AHEAD_S = 1e-3
+# warm-up without a configured alignment position: (lat rad, lon rad, h m)
+WARMUP_POSITION = (0.8, 0.7, 100.0)
+WARMUP_EXTRA_S = 3.0             # warm-up runs this long past the static alignment (s)
 NOTICE_LOG_LEVEL = {"error": logging.ERROR, "critical": logging.CRITICAL,
                     "warning": logging.WARNING}
 
@@ -109,7 +117,7 @@ class KernelReceiveClock:
             return now
         sec, nsec = struct.unpack_from("qq", self._buf)
         t = sec + nsec * 1e-9 - (self._wall() - now)
-        if not now - 1.0 <= t <= now + 1e-3:
+        if not now - KERNEL_STAMP_MAX_AGE_S <= t <= now + KERNEL_STAMP_MAX_AHEAD_S:
             self.fallbacks += 1
             return now
         return t
@@ -555,24 +563,25 @@ class App:
             fc = self.cfg.fusion
             core = FusionCore(fc)
             dt = 1.0 / fc.imu_rate_hz
-            lat, lon, h = (math.radians(fc.alignment.position[0]), math.radians(fc.alignment.position[1]),
-                           fc.alignment.position[2]) if fc.alignment.position else (0.8, 0.7, 100.0)
+            pos = fc.alignment.position
+            lat, lon, h = ((math.radians(pos[0]), math.radians(pos[1]), pos[2]) if pos
+                           else WARMUP_POSITION)
             fix = GnssFix(t_device_s=0.0, t_rx_s=0.0, source="warmup/gnss", lat_rad=lat,
                           lon_rad=lon, h_m=h, v_ned_mps=(0.0, 0.0, 0.0), sigma_h_m=1.0,
                           sigma_v_m=2.0, sigma_vel_mps=0.1, fix_type=3, ready=True, t_valid_s=0.0)
             core.push(fix, 0.0)
-            n = int((fc.alignment.static_s + 3.0) / dt)
+            n = int((fc.alignment.static_s + WARMUP_EXTRA_S) / dt)
             for k in range(1, n + 1):
                 t = k * dt
                 core.push(ImuSample(t_device_s=t, t_rx_s=t, source="warmup/imu",
-                                    dtheta_b_rad=(0.0, 0.0, 0.0), dv_b_mps=(0.0, 0.0, -9.80665 * dt),
+                                    dtheta_b_rad=(0.0, 0.0, 0.0), dv_b_mps=(0.0, 0.0, -G0_MPS2 * dt),
                                     dt_s=dt), t)
                 if k % int(1.0 / dt) == 0:
                     core.push(_replace(fix, t_device_s=t, t_valid_s=t), t)
             sol = core.solution()
             if sol is not None:
                 out = MavlinkOutput(self.cfg.output, wall_clock=self.wall_clock)
-                out.frames(sol, list(out._builders), 0)
+                out.frames(sol, out.stream_names, 0)
             log.info("warm-up: fusion core aligned and outputs built in %.2f s (mode %s)",
                      time.perf_counter() - t0, sol.mode if sol is not None else "align")
         except Exception as exc:                       # never let the warm-up block a start
@@ -695,7 +704,7 @@ class App:
         self.health_log.update(self.pipeline.codec_counts(), self.clock())
         self.health_status.update(self.pipeline.codec_counts(), self.clock())
         while True:
-            await asyncio.sleep(min(0.25, h.source_timeout_s / 2))
+            await asyncio.sleep(min(HEALTH_TICK_MAX_S, h.source_timeout_s / 2))
             now = self.clock()
             stalled = self._pending_input(now)
             if stalled is None:
