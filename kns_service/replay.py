@@ -10,21 +10,20 @@ bit for bit as they were sent live.
 - A ``.tlog`` (8-byte big-endian receive time in us since 1970, then one MAVLink frame,
   per record) is fed to the configuration's flight-controller link (or its first mavlink
   input) with the record time as receive time. Stretches that are not records are counted
-  (``corrupt_records``, ``skipped_bytes``) and skipped to the next plausible record.
+  (``corrupt_records``, ``skipped_bytes``) and skipped to the next plausible record, by the
+  same record splitter as the log reader (:func:`drivers.logs.tlog.split_tlog`).
 """
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from drivers.logs.tlog import split_tlog
 
 from .app import NavPipeline
 from .config import DaemonConfig, InputConfig, parse_config_text
 from .recorder import MAGIC, ReadStats, RecordType, read_session, session_files, session_header, unpack_solution
-
-_STX_V1, _STX_V2 = 0xFE, 0xFD
-_MAX_TLOG_STEP_S = 3 * 24 * 3600.0
 
 
 @dataclass
@@ -95,44 +94,16 @@ def is_tlog(path) -> bool:
         return f.read(len(MAGIC)) != MAGIC
 
 
-def _frame_len(buf: bytes, i: int) -> int | None:
-    """Length of a plausible MAVLink frame header at ``buf[i]``, or None."""
-    n = len(buf) - i
-    if n < 8:
-        return None
-    if buf[i] == _STX_V1:
-        length = buf[i + 1] + 8
-    elif buf[i] == _STX_V2:
-        if n < 12 or buf[i + 2] & ~0x01:
-            return None
-        length = buf[i + 1] + 12 + (13 if buf[i + 2] & 0x01 else 0)
-    else:
-        return None
-    return length if length <= n else None
-
-
 def tlog_chunks(buf: bytes, result: ReplayResult):
-    """Yield ``(t_rx_s, frame)`` of the records of a tlog image; a stretch that starts no
-    plausible record (frame header, timestamp within 3 days of the previous one) is skipped
-    to the next plausible record and counted once in ``result.corrupt_records``."""
-    i, n, last_t, in_garbage = 0, len(buf), None, False
-    while i + 8 < n:
-        t_s = struct.unpack_from(">Q", buf, i)[0] * 1e-6
-        flen = _frame_len(buf, i + 8)
-        ok = flen is not None and (last_t is None and t_s > 0.0 or last_t is not None
-                                   and abs(t_s - last_t) <= _MAX_TLOG_STEP_S)
-        if not ok:
-            if not in_garbage:
-                result.corrupt_records += 1
-                in_garbage = True
-            result.skipped_bytes += 1
-            i += 1
-            continue
-        in_garbage = False
-        last_t = t_s
-        yield t_s, bytes(buf[i + 8:i + 8 + flen])
-        i += 8 + flen
-    result.skipped_bytes += max(0, n - i)
+    """Yield ``(t_rx_s, frame)`` of the records of a tlog image (split by
+    :func:`drivers.logs.tlog.split_tlog`); a stretch that starts no plausible record is
+    skipped to the next plausible record and counted once in ``result.corrupt_records``,
+    every skipped byte in ``result.skipped_bytes``."""
+    def skipped(nbytes: int, corrupt: bool) -> None:
+        result.corrupt_records += corrupt
+        result.skipped_bytes += nbytes
+    for t_s, _msgid, frame in split_tlog(buf, skipped):
+        yield t_s, frame
 
 
 def _tlog_link(cfg: DaemonConfig) -> InputConfig:

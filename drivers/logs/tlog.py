@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -36,6 +37,7 @@ SOURCE = "tlog"
 FILE_SOURCE = "tlog/file"        # record-level counts (bytes between records), apart from
                                  # the codec's own under SOURCE
 _STX_V1, _STX_V2 = 0xFE, 0xFD
+_TIMESTAMP_LEN = 8                # bytes of a record's big-endian receive time (us)
 _MAX_TIMESTAMP_STEP_S = 3 * 24 * 3600.0      # as pymavlink: a jump beyond this is garbage
 _REFERENCE_IDS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
                   mavlink.MAVLINK_MSG_ID_PARAM_VALUE}
@@ -67,25 +69,28 @@ def _crc_ok(frame: bytes, mav: mavlink.MAVLink) -> bool:
     return True
 
 
-def tlog_records(buf: bytes, counters: Counters):
-    """Yield ``(t_rx_s, message id, frame bytes)`` of the records of a tlog image; bytes
-    that start no plausible record are counted (``garbage_bytes`` of ``tlog/file``) and
-    skipped. A record is plausible when its frame header is well formed and its timestamp
-    lies within three days of the previous record's; the first record, when the next one
-    is plausible too or its own frame passes the CRC check."""
+def split_tlog(buf: bytes, on_skip: Callable[[int, bool], None]):
+    """Yield ``(t_rx_s, message id, frame bytes)`` of the records of a tlog image, ``t_rx_s``
+    the record's receive time (s since 1970). A record is plausible when its frame header
+    is well formed and its timestamp lies within three days of the previous record's; the
+    first record, when the next one is plausible too or its own frame passes the CRC check.
+    Bytes that start no plausible record are skipped; ``on_skip(n_bytes, corrupt)`` reports
+    each run of them, once: ``corrupt`` is True for a run the scan stepped over to the next
+    plausible record (a corrupt chunk; bytes left at the end join it), False for the bytes
+    after the last record too few to hold one."""
     i, n, last_t = 0, len(buf), None
     skipped = 0
     mav = mavlink.MAVLink(None)
-    while i + 8 < n:
+    while i + _TIMESTAMP_LEN < n:
         t = struct.unpack_from(">Q", buf, i)[0] * 1e-6
-        frame = _frame_at(buf, i + 8)
+        frame = _frame_at(buf, i + _TIMESTAMP_LEN)
         ok = frame is not None
         if ok and last_t is None:                      # anchor the first record on the next
-            j = i + 8 + frame[0]
-            nxt = _frame_at(buf, j + 8) if j + 8 < n else None
+            j = i + _TIMESTAMP_LEN + frame[0]
+            nxt = _frame_at(buf, j + _TIMESTAMP_LEN) if j + _TIMESTAMP_LEN < n else None
             ok = j >= n or (nxt is not None and abs(
                 struct.unpack_from(">Q", buf, j)[0] * 1e-6 - t) <= _MAX_TIMESTAMP_STEP_S)
-            ok = ok or _crc_ok(buf[i + 8:j], mav)
+            ok = ok or _crc_ok(buf[i + _TIMESTAMP_LEN:j], mav)
         elif ok:
             ok = abs(t - last_t) <= _MAX_TIMESTAMP_STEP_S
         if not ok:
@@ -93,15 +98,23 @@ def tlog_records(buf: bytes, counters: Counters):
             skipped += 1
             continue
         if skipped:
-            counters.reject(FILE_SOURCE, Reason.GARBAGE_BYTES, skipped)
+            on_skip(skipped, True)
             skipped = 0
         length, msgid = frame
-        yield t, msgid, buf[i + 8:i + 8 + length]
+        start = i + _TIMESTAMP_LEN
+        yield t, msgid, buf[start:start + length]
         last_t = t
-        i += 8 + length
-    skipped += max(n - i, 0)
-    if skipped:
-        counters.reject(FILE_SOURCE, Reason.GARBAGE_BYTES, skipped)
+        i = start + length
+    tail = max(n - i, 0)
+    if skipped or tail:
+        on_skip(skipped + tail, bool(skipped))
+
+
+def tlog_records(buf: bytes, counters: Counters):
+    """Yield ``(t_rx_s, message id, frame bytes)`` of the records of a tlog image (see
+    :func:`split_tlog`); skipped bytes are counted as ``garbage_bytes`` of ``tlog/file``."""
+    return split_tlog(buf, lambda nbytes, _corrupt: counters.reject(
+        FILE_SOURCE, Reason.GARBAGE_BYTES, nbytes))
 
 
 def read_tlog(path, *, geoid_undulation_m: float = 0.0, limits: Limits = Limits(),
