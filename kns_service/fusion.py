@@ -20,14 +20,17 @@ from .modes import ModeConfig, ModeController
 from .nav import calibration
 from .nav.alignment import gyrocompass, level
 from .nav.attitude import euler_to_quat, quat_to_euler
+from .nav.earth import G0_MPS2
 from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
 
-EARTH_G_MPS2 = 9.80665
 TEST_RATIO_MAX_AGE_S = 5.0        # fusion-timeline s: an older test ratio is not reported
 _NO_RATIOS = (float("nan"),) * 4
 IMU_GAP_RATE_RADPS = 0.1        # body-rate change an IMU gap may hide (1 sigma), rad/s
 IMU_GAP_ACCEL_MPS2 = 3.0        # specific-force change an IMU gap may hide (1 sigma), m/s^2
+IMU_GAP_PERIODS = 5.0           # an IMU interval over this many nominal periods is a gap
+IMU_INTERVAL_TOLERANCE = 0.5    # periods: a timeline advance this far from the sample's
+                                # own interval replaces it (lost or late samples)
 
 
 @dataclass(frozen=True)
@@ -170,7 +173,7 @@ class FusionCore:
         if s.dtheta_b_rad is not None:
             return np.asarray(s.dtheta_b_rad), np.asarray(s.dv_b_mps), float(s.dt_s)
         dt = s.dt_s
-        if dt is None or not (0.0 < dt <= 5.0 / self.cfg.imu_rate_hz):
+        if dt is None or not (0.0 < dt <= IMU_GAP_PERIODS / self.cfg.imu_rate_hz):
             self._rates.pop(s.source, None)
             if dt is None or dt <= 0.0:
                 return None
@@ -217,9 +220,9 @@ class FusionCore:
         dth, dv, dt = inc
         period_s = 1.0 / self.cfg.imu_rate_hz
         advance_s = dt if prev_t_s is None else t_s - prev_t_s
-        if advance_s > 5.0 * period_s and not self._imu_gap(advance_s):
+        if advance_s > IMU_GAP_PERIODS * period_s and not self._imu_gap(advance_s):
             return
-        if advance_s > 0.0 and abs(advance_s - dt) > 0.5 * period_s:
+        if advance_s > 0.0 and abs(advance_s - dt) > IMU_INTERVAL_TOLERANCE * period_s:
             self.counters["imu_interval_fixed"] += 1
             dth, dv, dt = dth * (advance_s / dt), dv * (advance_s / dt), advance_s
         self.counters["imu"] += 1
@@ -234,7 +237,7 @@ class FusionCore:
         a = self.cfg.alignment
         f = dv / dt
         moving = (np.linalg.norm(dth / dt) > np.radians(a.max_rate_dps)
-                  or abs(np.linalg.norm(f) - EARTH_G_MPS2) > a.max_accel_dev_mps2)
+                  or abs(np.linalg.norm(f) - G0_MPS2) > a.max_accel_dev_mps2)
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
@@ -326,7 +329,7 @@ class FusionCore:
             return None
         s, L, P = f.ins.state, f.layout, f.P[0]
 
-        def cov(block, m=3):
+        def cov(block):
             out = np.full((3, 3), np.nan)
             if block in L:
                 sl = L[block]

@@ -62,6 +62,7 @@ from drivers.transports import Transport, transport_for_url
 from .faults import SUPPRESSED, SampleFaults
 from .scenario import Outage, Scenario
 from .scoring import Scorer, write_json, write_plot
+from .sensors.common import MG_MPS2
 from .stream import SimulatedFlight
 from .trajectory import Segment
 
@@ -561,7 +562,7 @@ class Emulator:
                 msg = self._mav.highres_imu_encode(round(fc_s * 1e6), *f, *w, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 25.0,
                                                    _HIGHRES_IMU_ACC_GYRO if s.valid else 0)
             else:
-                mg = np.clip(np.round(f / 9.80665e-3), -32767, 32767).astype(int)
+                mg = np.clip(np.round(f / MG_MPS2), -32767, 32767).astype(int)
                 mrad = np.clip(np.round(w * 1e3), -32767, 32767).astype(int)
                 msg = self._mav.scaled_imu_encode(round(fc_s * 1e3), *map(int, mg), *map(int, mrad), 0, 0, 0, 2500)
             self._send(name, self._pack(msg), fc_s)

@@ -21,10 +21,10 @@ import numpy as np
 
 from kns_service.configschema import param
 from kns_service.nav import earth
+from kns_service.nav.earth import G0_MPS2
 from kns_service.nav.attitude import (cross, euler_rates_to_body_rate, euler_to_dcm,
                                       euler_to_quat, matvec)
 
-G0_MPS2 = 9.80665   # standard gravity, used only to set the coordinated bank angle
 
 
 def _smoothstep(u):

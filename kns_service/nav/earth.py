@@ -9,6 +9,7 @@ F = 1.0 / 298.257223563              # flattening
 E2 = F * (2.0 - F)                   # first eccentricity squared
 B_M = A_M * (1.0 - F)                # semi-minor axis
 OMEGA_IE_RADPS = 7.292115e-5         # Earth rotation rate
+G0_MPS2 = 9.80665                    # standard gravity (the g of "mg" and of bank angles)
 GM_M3PS2 = 3.986004418e14            # geocentric gravitational constant
 G_EQUATOR_MPS2 = 9.7803253359        # normal gravity on the equator
 G_POLE_MPS2 = 9.8321849378           # normal gravity at the poles

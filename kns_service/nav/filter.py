@@ -158,7 +158,6 @@ class NavFilter:
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
         # latest innovation test ratio per update name: (NIS / gate threshold (B,), t_s)
         self.test_ratios: dict[str, tuple[np.ndarray, float]] = {}
-        self._reference_gates: dict[int, float] = {}
 
     # --- covariance ---------------------------------------------------------------
     def _initial_P(self):
@@ -310,9 +309,7 @@ class NavFilter:
         """Keep NIS / gate threshold of the realizations ``considered`` (> 1: rejected);
         with the gate off, against the threshold of ``REFERENCE_GATE_PROBABILITY``."""
         if thr is None or not np.isfinite(thr):
-            thr = self._reference_gates.get(dof)
-            if thr is None:
-                thr = self._reference_gates[dof] = chi2_gate(dof, REFERENCE_GATE_PROBABILITY)
+            thr = chi2_gate(dof, REFERENCE_GATE_PROBABILITY)          # cached
         old = self.test_ratios.get(name, (np.full(self.B, np.nan), 0.0))[0]
         self.test_ratios[name] = (np.where(considered, nis / thr, old), self.t_s)
 

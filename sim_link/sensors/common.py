@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kns_service.nav.earth import G0_MPS2
+
 DEG_RAD = np.pi / 180.0                       # degree -> rad
 ARCMIN_RAD = DEG_RAD / 60.0                   # arc minute -> rad
 ARCSEC_RAD = DEG_RAD / 3600.0                 # arc second -> rad
@@ -10,7 +12,7 @@ DPH_RADPS = DEG_RAD / 3600.0                  # deg/h -> rad/s
 DPSH_RADPSS = DEG_RAD / 60.0                  # deg/sqrt(h) -> rad/sqrt(s)
 DPH_PSH_RADPS_PSS = DPH_RADPS / 60.0          # (deg/h)/sqrt(h) -> (rad/s)/sqrt(s)
 MPS_PSH_MPS_PSS = 1.0 / 60.0                  # (m/s)/sqrt(h) -> (m/s)/sqrt(s)
-MG_MPS2 = 9.80665e-3                          # milli-g -> m/s^2 (standard gravity)
+MG_MPS2 = G0_MPS2 * 1e-3                      # milli-g -> m/s^2 (standard gravity)
 MG_PSH_MPS2_PSS = MG_MPS2 / 60.0              # mg/sqrt(h) -> (m/s^2)/sqrt(s)
 PPM = 1e-6                                    # part per million -> dimensionless
 
