@@ -674,6 +674,12 @@ def _figure(rows: int, height_in: float = 2.2):
     return fig, axes
 
 
+def _save(fig, path: Path, paths: list[Path]) -> None:
+    """Write ``fig`` to ``path`` (PNG, ``PLOT_DPI``) and note it in ``paths``."""
+    fig.savefig(path, dpi=PLOT_DPI, bbox_inches="tight")
+    paths.append(path)
+
+
 def _shade_outages(ax, outages: list[OutageResult]) -> None:
     for o in outages:
         ax.axvspan(o.outage.start_s, o.outage.end_s, color="0.85", lw=0, zorder=0)
@@ -732,8 +738,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         ax.set_title(title)
         ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
-        paths.append(out / "track.png")
-        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+        _save(fig, out / "track.png", paths)
     if "gps" in c:
         d = c["gps"]
         m = d["settled"]
@@ -751,8 +756,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         axes[0].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{title}: position minus GPS (grey: GNSS withheld)")
         axes[-1].set_xlabel("time from log start, s")
-        paths.append(out / "position_vs_gps.png")
-        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+        _save(fig, out / "position_vs_gps.png", paths)
         fig, axes = _figure(3)
         a = c.get("autopilot", {})
         for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
@@ -768,8 +772,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         axes[0].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{title}: velocity differences")
         axes[-1].set_xlabel("time from log start, s")
-        paths.append(out / "velocity_vs_gps.png")
-        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+        _save(fig, out / "velocity_vs_gps.png", paths)
     if "autopilot" in c:
         a = c["autopilot"]
         m = a["settled"]
@@ -786,8 +789,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         src = log.reference["autopilot_attitude"].source
         axes[0].set_title(f"{title}: attitude minus the autopilot's ({src})")
         axes[-1].set_xlabel("time from log start, s")
-        paths.append(out / "attitude_vs_autopilot.png")
-        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+        _save(fig, out / "attitude_vs_autopilot.png", paths)
     curves = [o for o in r.outages if len(o.curve)]
     if curves:
         fig, (ax,) = _figure(1, 4.0)
@@ -805,6 +807,5 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         ax.set_title(f"{title}: GNSS outages (solid KNS, dashed dead reckoning)")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7, ncol=2)
-        paths.append(out / "outages.png")
-        fig.savefig(paths[-1], dpi=PLOT_DPI, bbox_inches="tight")
+        _save(fig, out / "outages.png", paths)
     return paths
