@@ -90,7 +90,6 @@ class SdNotify:
 @dataclass
 class _SourceState:
     accepted: int = 0
-    rejected: int = 0
     last_change_s: float = 0.0
     lost: bool = False
     rate_hz: float = 0.0
