@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, replace
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .configschema import ConfigError, param
+from .mavlink_out import deg_e7
 
 PROFILE_NAMES = ("generic", "ardupilot", "px4")
 IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_IMU")
@@ -47,7 +48,7 @@ PX4_ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "MOCAP")
 DEFAULT_GNSS_RATE_HZ = 5.0
 DEFAULT_RVS_RATE_HZ = 10.0
 ORIGIN_MATCH_E7 = 2                     # echoed origin within 2e-7 deg (~2 cm): confirmed
-ORIGIN_MATCH_MM = 10
+ORIGIN_MATCH_MM = 10                    # and altitude within 10 mm
 
 
 @dataclass(frozen=True)
@@ -373,7 +374,7 @@ class AutopilotLink:
                                  f"({ap.name.removeprefix('MAV_AUTOPILOT_') if ap else msg.autopilot})"
                                  f" heard")
             self.connected = True
-            self._restart(t_s)
+            self._restart()
         elif not self.connected or gap > self.cfg.heartbeat_timeout_s:
             self.connected = True
             if t_s - self._reboot_s > self.cfg.heartbeat_timeout_s:   # else: seen already
@@ -427,7 +428,7 @@ class AutopilotLink:
             self.counters.origin_mismatch += 1
 
     # --- sessions ----------------------------------------------------------------------
-    def _restart(self, t_s: float) -> None:
+    def _restart(self) -> None:
         """Ask for every stream again (first heartbeat, reboot) and re-send the origin."""
         self.counters.sessions += 1
         self._queue.clear()
@@ -445,7 +446,7 @@ class AutopilotLink:
         self._reboot_s = t_s
         self._notice("warning", f"KNS: autopilot reboot ({why}): asking streams"
                                 f"{' and origin' if self.origin_wanted else ''} again")
-        self._restart(t_s)
+        self._restart()
 
     def _interval_command(self, st: StreamState) -> _Command:
         spec = st.spec
@@ -516,8 +517,7 @@ class AutopilotLink:
             return
         if self.origin_e7 is None:
             lat, lon, h = origin_lla
-            self.origin_e7 = (int(round(math.degrees(lat) * 1e7)), int(round(math.degrees(lon) * 1e7)),
-                              int(round((h - self._geoid_m) * 1e3)))
+            self.origin_e7 = (deg_e7(lat), deg_e7(lon), int(round((h - self._geoid_m) * 1e3)))
             self.origin_state = "due"
         state = self.origin_state
         if state == "sent" and t_s - self._origin_sent_s >= self.cfg.ack_timeout_s:

@@ -169,6 +169,11 @@ def gps_week_time(unix_s: float) -> tuple[int, int]:
     return week, int(round((gps_s - week * 604800.0) * 1e3)) % 604800000
 
 
+def deg_e7(angle_rad: float) -> int:
+    """An angle (rad) in MAVLink's integer unit of 1e-7 degree."""
+    return int(round(math.degrees(angle_rad) * 1e7))
+
+
 def _clamp_i16(x: float) -> int:
     return max(-_I16, min(_I16, int(round(x))))
 
@@ -302,8 +307,8 @@ class MavlinkOutput:
         vn, ve, vd = sol.v_n_mps
         hdg = math.degrees(sol.euler_rad[2]) % 360.0
         return self.mav.global_position_int_encode(
-            (time_usec // 1000) & 0xFFFFFFFF, int(round(math.degrees(sol.lat_rad) * 1e7)),
-            int(round(math.degrees(sol.lon_rad) * 1e7)), int(round(h_msl * 1e3)),
+            (time_usec // 1000) & 0xFFFFFFFF, deg_e7(sol.lat_rad), deg_e7(sol.lon_rad),
+            int(round(h_msl * 1e3)),
             int(round((sol.h_m - self.origin[2]) * 1e3)), _clamp_i16(vn * 100.0),
             _clamp_i16(ve * 100.0), _clamp_i16(vd * 100.0), int(round(hdg * 100.0)) % 36000)
 
@@ -325,7 +330,7 @@ class MavlinkOutput:
         vn, ve, vd = sol.v_n_mps
         return self.mav.gps_input_encode(
             time_usec, self.cfg.gps_input_id, ignore, week_ms, week, mavlink.GPS_FIX_TYPE_3D_FIX,
-            int(round(math.degrees(sol.lat_rad) * 1e7)), int(round(math.degrees(sol.lon_rad) * 1e7)),
+            deg_e7(sol.lat_rad), deg_e7(sol.lon_rad),
             sol.h_m - self.cfg.geoid_undulation_m, max(sig_h, 0.5), max(sig_v, 0.5), vn, ve, vd,
             sig_vel, sig_h, sig_v, self.cfg.gps_input_satellites)
 
