@@ -106,17 +106,18 @@ class LogData:
 
     def imu_sources(self) -> dict[str, int]:
         """IMU sources and their sample counts, most samples first."""
-        counts: dict[str, int] = {}
-        for s in self.samples:
-            if isinstance(s, ImuSample):
-                counts[s.source] = counts.get(s.source, 0) + 1
-        return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+        return self._source_counts(ImuSample)
 
     def gnss_sources(self) -> dict[str, int]:
         """GNSS sources and their sample counts, most samples first."""
+        return self._source_counts(GnssFix)
+
+    def _source_counts(self, kind: type) -> dict[str, int]:
+        """Sources of the samples of type ``kind`` and their counts, most samples first
+        (sources with equal counts in the order they first appear)."""
         counts: dict[str, int] = {}
         for s in self.samples:
-            if isinstance(s, GnssFix):
+            if isinstance(s, kind):
                 counts[s.source] = counts.get(s.source, 0) + 1
         return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
