@@ -16,10 +16,10 @@ class GnssControl:
     """GNSS acquisition and fusion for the B realizations of a NavFilter.
 
     Acquisition (the first valid fix, ``reacquire_after`` consecutive rejected epochs, the
-    first valid fix after a gap in valid fixes longer than ``gnss_gap_reset_s``, or the first fix in motion
-    while the heading is still unknown): heading from GNSS
-    velocity against the INS velocity (in motion), then position and velocity reset to the
-    fix with the covariance set to match. Each acquisition after the first is a reset,
+    first valid fix after a gap in valid fixes longer than ``gnss_gap_reset_s``, or the
+    first fix in motion while the heading is still unknown): heading from GNSS velocity
+    against the INS velocity (in motion), then position and velocity reset to the fix
+    with the covariance set to match. Each acquisition after the first is a reset,
     counted in ``resets``."""
 
     def __init__(self, cfg, batch: int, reacquire_after: int = 10,

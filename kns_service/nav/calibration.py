@@ -71,10 +71,9 @@ def apply(filt, calibration: dict) -> list[str]:
             est[:] = value[0]
         else:
             est[:] = value
-        idx = np.arange(sl.start, sl.stop)
-        filt.P[:, idx, :] = 0.0
-        filt.P[:, :, idx] = 0.0
-        filt.P[:, idx, idx] = sigma ** 2
+        every = np.ones(filt.B, bool)
+        for i, s in enumerate(sigma):
+            filt.reset_states(block, i, s, every)
         done.append(block)
     if "tau_gnss" in done:
         filt.tau_gnss_prior = (float(np.atleast_1d(calibration["tau_gnss"]["value"])[0]),
