@@ -22,6 +22,7 @@ _RVS = struct.Struct("<3fBB")  # height m, vx m/s, vz m/s, flags, quality
 _CRC = struct.Struct("<I")
 HEADER_LEN = _HEADER.size  # 14
 CRC_LEN = _CRC.size  # 4
+_CRC_FROM = len(SYNC)  # the CRC-32 covers the frame from after the sync bytes to the CRC
 
 
 class MsgId(IntEnum):
@@ -56,7 +57,7 @@ class RvsFlags(IntFlag):
 
 def _frame(msg_id: MsgId, counter: int, t_device_us: int, payload: bytes) -> bytes:
     body = _HEADER.pack(SYNC, msg_id, len(payload), counter & 0xFFFF, t_device_us) + payload
-    return body + _CRC.pack(zlib.crc32(body[2:]))
+    return body + _CRC.pack(zlib.crc32(body[_CRC_FROM:]))
 
 
 def pack_imu_frame(
@@ -121,7 +122,7 @@ class _KnsDeframer(Deframer[bytearray]):
         return HEADER_LEN + buf[i + 3] + CRC_LEN if PAYLOAD_LEN[buf[i + 2]] == buf[i + 3] else -1
 
     def _check(self, frame: bytearray) -> bytearray | Reason:
-        ok = zlib.crc32(memoryview(frame)[2:-CRC_LEN]) == _CRC.unpack_from(frame, len(frame) - CRC_LEN)[0]
+        ok = zlib.crc32(memoryview(frame)[_CRC_FROM:-CRC_LEN]) == _CRC.unpack_from(frame, len(frame) - CRC_LEN)[0]
         return frame if ok else Reason.CRC
 
 
@@ -186,30 +187,22 @@ class KnsFrameCodec:
             else:
                 h, vx, vz, flags, quality = _RVS.unpack_from(frame, HEADER_LEN)
                 healthy = not flags & RvsFlags.FAULT
-                admit(
-                    out,
-                    RadarAltitude(
-                        t_device_s=t_dev,
-                        t_rx_s=t_rx_s,
-                        source=src,
-                        valid=healthy and bool(flags & RvsFlags.HEIGHT_VALID),
-                        height_m=h,
-                    ),
-                    self.limits,
-                    self.counters,
+                height = RadarAltitude(
+                    t_device_s=t_dev,
+                    t_rx_s=t_rx_s,
+                    source=src,
+                    valid=healthy and bool(flags & RvsFlags.HEIGHT_VALID),
+                    height_m=h,
                 )
-                admit(
-                    out,
-                    DopplerVelocity(
-                        t_device_s=t_dev,
-                        t_rx_s=t_rx_s,
-                        source=src,
-                        valid=healthy and bool(flags & RvsFlags.VELOCITY_VALID),
-                        vx_a_mps=vx,
-                        vz_a_mps=vz,
-                        quality=quality,
-                    ),
-                    self.limits,
-                    self.counters,
+                velocity = DopplerVelocity(
+                    t_device_s=t_dev,
+                    t_rx_s=t_rx_s,
+                    source=src,
+                    valid=healthy and bool(flags & RvsFlags.VELOCITY_VALID),
+                    vx_a_mps=vx,
+                    vz_a_mps=vz,
+                    quality=quality,
                 )
+                for sample in (height, velocity):
+                    admit(out, sample, self.limits, self.counters)
         return out
