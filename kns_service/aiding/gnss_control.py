@@ -10,6 +10,11 @@ from .gnss import GnssEpoch, position_measurement, velocity_measurement
 
 HEADING_ALIGN_MIN_SPEED_MPS = 5.0
 HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
+# heading sigma after the alignment from velocity: this many velocity sigmas over the
+# speed, combined with a floor
+HEADING_ALIGN_VEL_SIGMAS = 3.0
+HEADING_ALIGN_SIGMA_FLOOR_RAD = np.radians(0.2)
+RESET_VEL_SIGMA_MPS = 0.1               # velocity sigma (white part) after a reset to a fix
 
 
 class GnssControl:
@@ -85,18 +90,18 @@ class GnssControl:
         # only at the first acquisition or while the heading is unknown: a re-acquisition
         # after a gap keeps the heading the filter has
         first = mask & (~self.acquired | self.heading_pending)
-        d_psi = np.where(first & np.isfinite(psi_gnss) & np.isfinite(psi_ins)
-                         & cfg.gnss_heading_alignment, wrap_pi(psi_ins - psi_gnss), 0.0)
+        aligned = (first & np.isfinite(psi_gnss) & np.isfinite(psi_ins)
+                   & cfg.gnss_heading_alignment)
+        d_psi = np.where(aligned, wrap_pi(psi_ins - psi_gnss), 0.0)
         s = filt.ins.state
         rot = np.zeros((filt.B, 3))
         rot[:, 2] = -d_psi
         s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(rot), s.q_nb))
-        aligned = first & np.isfinite(psi_gnss) & np.isfinite(psi_ins) & cfg.gnss_heading_alignment
         self.heading_pending &= ~aligned
         if aligned.any() and "psi" in L:
             speed = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
-            sig = np.hypot(3.0 * cfg.gnss_vel_sigma_mps / np.maximum(speed, 1.0),
-                           np.radians(0.2))
+            sig = np.hypot(HEADING_ALIGN_VEL_SIGMAS * cfg.gnss_vel_sigma_mps
+                           / np.maximum(speed, 1.0), HEADING_ALIGN_SIGMA_FLOOR_RAD)
             filt.reset_states("psi", 2, sig, aligned)
             if "tau_gnss" in L:
                 # what the latency state learnt with a wrong heading is not to be trusted
@@ -113,7 +118,7 @@ class GnssControl:
             sv = ep.sigma_v_m if ep.sigma_v_m is not None else 2.0 * ep.sigma_h_m
             sigma_pos = np.stack([ep.sigma_h_m, ep.sigma_h_m, sv], -1)
         filt.reset_position_velocity(ep.lat_rad, ep.lon_rad, ep.h_m, v_now, sigma_pos,
-                                     np.full(3, 0.1), mask=mask)
+                                     np.full(3, RESET_VEL_SIGMA_MPS), mask=mask)
         if "psi" in L and (mask & self.heading_pending).any():
             # heading still unknown: keep the filter off it until the alignment in motion
             filt.reset_states("psi", 2, 0.0, mask & self.heading_pending)
