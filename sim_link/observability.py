@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kns_service.nav.filter import InitialSigma
+
 from .scenario import Scenario
 from .sensors.common import ARCMIN_RAD
 
@@ -33,7 +35,7 @@ def doppler_information(scn: Scenario, t_from_s: float, t_to_s: float) -> np.nda
     st = traj.state_at(t)
     C_bn = np.swapaxes(st.C_nb, -1, -2)
     v_b = np.einsum("tij,tj->ti", C_bn, st.v_n_mps)
-    # d v_b / dt = C_bn a_n - omega_nb_b x v_b (omega_nb from the body and earth rates)
+    # d v_b / dt: forward difference of the truth over 1 ms
     dt = 1e-3
     st2 = traj.state_at(t + dt)
     v_b2 = np.einsum("tij,tj->ti", np.swapaxes(st2.C_nb, -1, -2), st2.v_n_mps)
@@ -49,16 +51,18 @@ def doppler_information(scn: Scenario, t_from_s: float, t_to_s: float) -> np.nda
 
 
 def doppler_crlb(scn: Scenario, t_from_s: float | None = None, t_to_s: float | None = None,
-                 prior_sigma=(None, None, None, 0.01, 0.15)) -> dict[str, float]:
+                 prior_sigma=None) -> dict[str, float]:
     """Cramér-Rao bound (1 sigma) of each Doppler parameter over [t_from_s, t_to_s]
     (default: the RVS window of the scenario to its end): gamma in arcmin, k unitless,
-    tau in s. ``prior_sigma`` (gamma's default: the scenario's mounting sigma) adds the
-    prior information."""
+    tau in s. ``prior_sigma`` (5,) adds the prior information; default: the scenario's
+    mounting sigma for gamma, the filter's initial sigmas for k and tau."""
     t0 = (scn.timeline.rvs_on_s or 0.0) if t_from_s is None else t_from_s
     t1 = scn.trajectory.build().duration_s if t_to_s is None else t_to_s
     J = doppler_information(scn, max(t0, scn.rvs.vel_latency_s), t1)
-    g = scn.rvs.gamma_sigma_arcmin * ARCMIN_RAD
-    p = np.array([g if s is None else s for s in prior_sigma], float)
+    if prior_sigma is None:
+        ini = InitialSigma()
+        prior_sigma = (scn.rvs.gamma_sigma_arcmin * ARCMIN_RAD,) * 3 + (ini.k_rvs, ini.tau_rvs_s)
+    p = np.asarray(prior_sigma, float)
     cov = np.linalg.inv(J + np.diag(1.0 / p**2))
     sd = np.sqrt(np.diag(cov))
     out = {name: float(s) for name, s in zip(PARAMS, sd)}
