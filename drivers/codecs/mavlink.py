@@ -27,6 +27,8 @@ _STX_V1 = 0xFE
 _STX_V2 = 0xFD
 _IFLAG_SIGNED = 0x01
 _SIGNATURE_LEN = 13
+_V1_OVERHEAD = 8  # MAVLink 1 header (6) + CRC (2), bytes
+_V2_OVERHEAD = 12  # MAVLink 2 header (10) + CRC (2), bytes, without the signature
 _MG_TO_MPS2 = G0_MPS2 * 1e-3
 _HIGHRES_IMU_ACC_GYRO = 0x3F  # fields_updated bits of x/y/z acc and gyro
 _U16_UNKNOWN = 0xFFFF
@@ -58,6 +60,21 @@ class MavlinkConfig:
     geoid_undulation_m: float = 0.0
 
 
+def frame_length(buf: bytes | bytearray, i: int) -> int:
+    """Total length (bytes) of the MAVLink 1/2 frame whose start byte is ``buf[i]`` (0xFE or
+    0xFD), from its header: 0 while the header is incomplete, -1 for impossible
+    incompatibility flags (MAVLink 2)."""
+    n = len(buf) - i
+    if buf[i] == _STX_V1:
+        return buf[i + 1] + _V1_OVERHEAD if n > 1 else 0
+    if n < 3:
+        return 0
+    flags = buf[i + 2]
+    if flags & ~_IFLAG_SIGNED:
+        return -1
+    return buf[i + 1] + _V2_OVERHEAD + (_SIGNATURE_LEN if flags else 0)
+
+
 class _MavlinkDeframer(Deframer[mavlink.MAVLink_message]):
     start = re.compile(b"[\xfd\xfe]")
 
@@ -66,16 +83,7 @@ class _MavlinkDeframer(Deframer[mavlink.MAVLink_message]):
         self._mav = mav
         self._key = key
 
-    def _length(self, buf: bytearray, i: int) -> int:
-        n = len(buf) - i
-        if buf[i] == _STX_V1:
-            return buf[i + 1] + 8 if n > 1 else 0
-        if n < 3:
-            return 0
-        flags = buf[i + 2]
-        if flags & ~_IFLAG_SIGNED:
-            return -1
-        return buf[i + 1] + 12 + (_SIGNATURE_LEN if flags else 0)
+    _length = staticmethod(frame_length)
 
     def _check(self, frame: bytearray) -> mavlink.MAVLink_message | Reason:
         try:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from drivers.codecs.mavlink import MavlinkCodec, MavlinkConfig
+from drivers.codecs.mavlink import MavlinkCodec, MavlinkConfig, frame_length
 from drivers.counters import Counters, Reason
 from drivers.samples import GnssFix
 from drivers.validation import Limits
@@ -44,21 +44,17 @@ _REFERENCE_IDS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MS
 
 
 def _frame_at(buf: bytes, i: int) -> tuple[int, int] | None:
-    """(frame length, message id) of a MAVLink frame starting at ``buf[i]``, or None."""
-    n = len(buf) - i
-    if n < 8:
+    """(frame length, message id) of a whole MAVLink frame starting at ``buf[i]``, or None."""
+    if i >= len(buf):
         return None
     stx = buf[i]
-    if stx == _STX_V1:
-        length, msgid = buf[i + 1] + 8, buf[i + 5]
-    elif stx == _STX_V2:
-        if n < 12 or buf[i + 2] & ~0x01:
-            return None
-        length = buf[i + 1] + 12 + (13 if buf[i + 2] & 0x01 else 0)
-        msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-    else:
+    if stx != _STX_V1 and stx != _STX_V2:
         return None
-    return (length, msgid) if length <= n else None
+    length = frame_length(buf, i)
+    if length <= 0 or i + length > len(buf):
+        return None
+    msgid = buf[i + 5] if stx == _STX_V1 else buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+    return length, msgid
 
 
 def _crc_ok(frame: bytes, mav: mavlink.MAVLink) -> bool:
