@@ -16,6 +16,8 @@ from drivers.validation import Limits, admit
 _KNOT_MPS = 1852.0 / 3600.0
 _KMH_MPS = 1.0 / 3.6
 _MAX_LINE = 512  # longer runs without a line end are taken as garbage
+_FIX_NONE = 1  # MAVLink GPS_FIX_TYPE_NO_FIX
+_FIX_2D = 2  # MAVLink GPS_FIX_TYPE_2D_FIX: the least fix that is valid and ready
 # GGA quality -> MAVLink GPS_FIX_TYPE (a GGA with altitude is a 3D fix; 6 = dead reckoning)
 _GGA_FIX_TYPE = {0: 1, 1: 3, 2: 4, 3: 3, 4: 6, 5: 5, 6: 1, 7: 1, 8: 1}
 SENTENCES = frozenset({"GGA", "RMC", "VTG", "GST"})
@@ -154,18 +156,21 @@ class NmeaCodec:
             self.counters.reject(self.source, Reason.IGNORED)  # epoch without time or position
             return
         if gga is not None:
-            fix_type = _GGA_FIX_TYPE.get(gga.quality, 1) if gga.quality != "" else 1
+            fix_type = _GGA_FIX_TYPE.get(gga.quality, _FIX_NONE) if gga.quality != "" else _FIX_NONE
         else:
-            fix_type = 2 if rmc.status == "A" else 1
+            fix_type = _FIX_2D if rmc.status == "A" else _FIX_NONE
         lat, lon = _num(pos.lat), _num(pos.lon)
         if lat is None or lon is None:
-            fix_type = min(fix_type, 1)
-        if vtg is not None and _num(vtg.sogk) is not None:
-            v_ned = _velocity_ne(_num(vtg.sogk) * _KMH_MPS, _num(vtg.cogt))
-        elif vtg is not None and _num(vtg.sogn) is not None:
-            v_ned = _velocity_ne(_num(vtg.sogn) * _KNOT_MPS, _num(vtg.cogt))
-        elif rmc is not None and _num(rmc.spd) is not None:
-            v_ned = _velocity_ne(_num(rmc.spd) * _KNOT_MPS, _num(rmc.cog))
+            fix_type = min(fix_type, _FIX_NONE)
+        sog_kmh = _num(vtg.sogk) if vtg is not None else None
+        sog_kn = _num(vtg.sogn) if vtg is not None else None
+        spd_kn = _num(rmc.spd) if rmc is not None else None
+        if sog_kmh is not None:
+            v_ned = _velocity_ne(sog_kmh * _KMH_MPS, _num(vtg.cogt))
+        elif sog_kn is not None:
+            v_ned = _velocity_ne(sog_kn * _KNOT_MPS, _num(vtg.cogt))
+        elif spd_kn is not None:
+            v_ned = _velocity_ne(spd_kn * _KNOT_MPS, _num(rmc.cog))
         else:
             v_ned = None
         h_msl = _num(gga.alt) if gga is not None else None
@@ -177,7 +182,7 @@ class NmeaCodec:
                 sigma_h = math.sqrt(0.5 * (s_lat * s_lat + s_lon * s_lon))
             sigma_v = _num(gst.stdAlt)
         valid = (
-            fix_type >= 2
+            fix_type >= _FIX_2D
             and (rmc is None or rmc.status == "A")
             and (vtg is None or getattr(vtg, "posMode", "A") != "N")
         )
@@ -196,7 +201,7 @@ class NmeaCodec:
             sigma_v_m=sigma_v,
             fix_type=fix_type,
             num_sats=int(gga.numSV) if gga is not None and gga.numSV != "" else None,
-            ready=fix_type >= 2,
+            ready=fix_type >= _FIX_2D,
             t_valid_s=t_s,
         )
         admit(out, fix, self.limits, self.counters)
