@@ -16,7 +16,9 @@ from drivers.validation import Limits, admit
 
 _SYNC = b"\xb5\x62"
 _NAV_PVT = (0x01, 0x07)
-_NAV_PVT_LEN = 92
+_NAV_PVT_LEN = 92  # payload bytes
+_HEADER_LEN = 6  # sync (2), class, id, payload length (2, little-endian)
+_CK_LEN = 2  # CK_A, CK_B
 _MAX_PAYLOAD = 4096  # larger lengths are taken as garbage
 # UBX fixType -> MAVLink GPS_FIX_TYPE: no fix, dead reckoning only, 2D, 3D, GNSS + DR, time only
 _FIX_TYPE = {0: 1, 1: 1, 2: 2, 3: 3, 4: 3, 5: 1}
@@ -38,16 +40,18 @@ class _UbxDeframer(Deframer[bytearray]):
         n = len(buf) - i
         if n > 1 and buf[i + 1] != _SYNC[1]:
             return -1
-        if n < 6:
+        if n < _HEADER_LEN:
             return 0
         length = buf[i + 4] | buf[i + 5] << 8
-        return length + 8 if length <= _MAX_PAYLOAD else -1
+        return _HEADER_LEN + length + _CK_LEN if length <= _MAX_PAYLOAD else -1
 
     def _check(self, frame: bytearray) -> bytearray | Reason:
-        return frame if ubx_checksum(memoryview(frame)[2:-2]) == frame[-2:] else Reason.CRC
+        return frame if ubx_checksum(memoryview(frame)[len(_SYNC) : -_CK_LEN]) == frame[-_CK_LEN:] else Reason.CRC
 
 
 def _fix_type(m: UBXMessage) -> int:
+    """MAVLink GPS_FIX_TYPE of a NAV-PVT: a 3D fix (3) with carrier solution float/fixed is
+    RTK float (5) / RTK fixed (6), with differential corrections DGPS (4)."""
     fix = _FIX_TYPE.get(m.fixType, 1)
     if fix != 3:
         return fix
@@ -81,7 +85,7 @@ class UbxCodec:
                 self.counters.reject(self.source, Reason.IGNORED)
                 continue
             try:
-                if len(frame) != _NAV_PVT_LEN + 8:
+                if len(frame) != _HEADER_LEN + _NAV_PVT_LEN + _CK_LEN:
                     raise UBXParseError("NAV-PVT length")
                 m = UBXReader.parse(bytes(frame))
             except (UBXParseError, UBXMessageError, UBXTypeError):
