@@ -57,13 +57,14 @@ def replay_flight_log(args) -> dict:
 
     from ..logreplay import (DEFAULT_PROFILE, ReplayOptions, load_fusion_config, replay_log,
                              write_outputs)
-    cfg = load_fusion_config(args.config or args.profile or DEFAULT_PROFILE)
+    config_file = args.config or args.profile or DEFAULT_PROFILE
+    cfg = load_fusion_config(config_file)
     log = read_log(args.log, geoid_undulation_m=args.geoid_undulation)
     options = ReplayOptions(imu_source=args.imu, gnss_source=args.gnss,
                             outages=tuple(args.gnss_outage or ()), heading=args.heading,
                             gnss_delay_s=args.gnss_delay, window_s=args.window)
     result = replay_log(log, cfg, options)
-    result.summary["config"]["file"] = str(args.config or args.profile or DEFAULT_PROFILE)
+    result.summary["config"]["file"] = str(config_file)
     paths = write_outputs(result, args.out, plots=not args.no_plots)
     print(format_summary(result.summary))
     print("written: " + ", ".join(str(p) for p in paths))
