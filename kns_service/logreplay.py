@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,7 @@ from drivers.logs import LogData, ReferenceSeries
 from drivers.samples import GnssFix, ImuSample, RadarAltitude
 
 from .configschema import build, load_toml, shipped_or_path
-from .fusion import FusionConfig, FusionCore, NavSolution
+from .fusion import IMU_GAP_PERIODS, FusionConfig, FusionCore, NavSolution
 from .nav import earth
 from .nav.attitude import dcm_to_euler, euler_to_dcm, wrap_pi
 from .nav.strapdown import NavState, RateIntegrator, Strapdown
@@ -132,13 +132,17 @@ def _alignment_time_estimate(log: LogData, static_s: float, options: ReplayOptio
     return max(start + static_s, gnss[0] if gnss else -np.inf)
 
 
+_IMU_RATE_RANGE_HZ = next((f.metadata["min"], f.metadata["max"])     # the schema's range
+                          for f in fields(FusionConfig) if f.name == "imu_rate_hz")
+
+
 def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
                    options: ReplayOptions) -> tuple[FusionConfig, dict]:
     """The FusionConfig the log is replayed with: ``imu_rate_hz`` set to the log's rate
     (within the schema's 10..2000 Hz) and the heading source per ``options.heading`` (for
     ``autopilot``: the circular mean of the autopilot's yaw over the ``alignment.static_s``
     before the expected alignment time); with a note of what was set."""
-    rate = (float(np.clip(imu_rate_hz, 10.0, 2000.0)) if np.isfinite(imu_rate_hz)
+    rate = (float(np.clip(imu_rate_hz, *_IMU_RATE_RANGE_HZ)) if np.isfinite(imu_rate_hz)
             else cfg.imu_rate_hz)
     note = {"imu_rate_hz": rate, "heading": options.heading}
     align = cfg.alignment
@@ -237,7 +241,7 @@ class OutageResult:
 class _DeadReckoning:
     """The baseline: strapdown mechanization of the raw IMU samples from a start state,
     with the increments formed as FusionCore forms them (trapezoidal from rates, restarted
-    at gaps longer than 5 nominal intervals)."""
+    at gaps longer than ``IMU_GAP_PERIODS`` nominal intervals)."""
 
     def __init__(self, sol: NavSolution, max_dt_s: float):
         state = NavState(np.array([sol.lat_rad]), np.array([sol.lon_rad]), np.array([sol.h_m]),
@@ -342,7 +346,7 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     imu_t = np.array([log.time_s(s) for s in log.samples if s.source == imu_src])
     cfg, note = config_for_log(cfg, log, measured_rate_hz(imu_t), options)
     core = FusionCore(cfg)
-    max_dt_s = 5.0 / cfg.imu_rate_hz
+    max_dt_s = IMU_GAP_PERIODS / cfg.imu_rate_hz           # as FusionCore: longer is a gap
     outages = [OutageResult(o) for o in options.outages]
     dr: list[_DeadReckoning | None] = [None] * len(outages)
     trace = Trace()
