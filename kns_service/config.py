@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .autopilot import AutopilotConfig, apply_profile
-from .configschema import ConfigError, build, load_toml, param
+from .configschema import ConfigError, build, param
 from .fusion import FusionConfig
 
 PROTOCOLS = ("mavlink", "kns-frames", "ubx", "nmea")
@@ -445,10 +445,14 @@ def parse_config_text(text: str, source: str = "<text>") -> DaemonConfig:
 
 
 def load_config(path) -> DaemonConfig:
-    """DaemonConfig from a TOML file; ConfigError naming the file or the key on any fault."""
+    """DaemonConfig from a TOML file; ConfigError naming the file or the key on any fault.
+    The file is read once: the text kept for recordings is the text parsed."""
     p = Path(path)
-    data = load_toml(p)
-    return parse_config(data, text=p.read_text(), source=str(p))
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+    return parse_config_text(text, source=str(p))
 
 
 # --- reference documentation -------------------------------------------------------------
