@@ -54,7 +54,7 @@ from drivers.validation import G0_MPS2, Limits, StuckDetector
 
 from .autopilot import AutopilotLink, daemon_plan, describe
 from .calibration_store import CalibrationStore
-from .config import DaemonConfig, InputConfig
+from .config import KINDS, DaemonConfig, InputConfig
 from .nav import calibration as nav_calibration
 from .fusion import FusionCore
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
@@ -192,8 +192,7 @@ class NavPipeline:
         self.cfg = cfg
         self.links = {i.name: Link(i, make_codec(i), frozenset(i.fused_kinds)) for i in cfg.inputs}
         timing = {i.name: SourceTiming(i.clock_domain, i.timestamps == "receive",
-                                       {k: i.latency_s.of(k) for k in ("imu", "gnss", "radar",
-                                                                        "doppler")})
+                                       {k: i.latency_s.of(k) for k in KINDS})
                   for i in cfg.inputs}
         self.aligner = TimeAligner(cfg.timing, timing)
         self.core = FusionCore(cfg.fusion, prior=prior)
