@@ -40,6 +40,8 @@ SOURCE = "df"
 _ROTATION_PITCH_270 = 25          # MAV_SENSOR_ROTATION_PITCH_270: looking down
 _RANGEFINDER_GOOD = 4             # RangeFinder::Status::Good
 _EKF_TYPES = ("XKF1", "NKF1", "EKF1")
+_GPS_2D_FIX, _GPS_3D_FIX = 2, 3   # GPS.Status, numbered as MAVLink's GPS_FIX_TYPE
+_HDOP_UNKNOWN = 99.0              # an HDop at or above this is taken as none (no sigma from it)
 
 
 def _field(m, name, default=None):
@@ -137,16 +139,16 @@ class _DataflashDecoder:
         hacc, vacc, sacc = self.gpa.get((instance, t), (None, None, None))
         hdop = _field(m, "HDop")
         sigma_h = (float(hacc) if hacc else
-                   float(hdop) * self.uere_m / math.sqrt(2.0) if hdop and hdop < 99.0 else None)
+                   float(hdop) * self.uere_m / math.sqrt(2.0) if hdop and hdop < _HDOP_UNKNOWN else None)
         fix = GnssFix(
-            t_device_s=t, t_rx_s=t, source=f"{SOURCE}/GPS:{instance}", valid=status >= 3,
+            t_device_s=t, t_rx_s=t, source=f"{SOURCE}/GPS:{instance}", valid=status >= _GPS_3D_FIX,
             lat_rad=math.radians(float(m.Lat)), lon_rad=math.radians(float(m.Lng)),
             h_m=h_msl + self.geoid_undulation_m, h_msl_m=h_msl,
             v_ned_mps=(speed * math.cos(course), speed * math.sin(course),
                        None if vz is None else float(vz)),
             sigma_h_m=sigma_h, sigma_v_m=float(vacc) if vacc else None,
             sigma_vel_mps=float(sacc) if sacc else None, fix_type=status,
-            num_sats=int(_field(m, "NSats", 0)) or None, ready=status >= 2, t_valid_s=t)
+            num_sats=int(_field(m, "NSats", 0)) or None, ready=status >= _GPS_2D_FIX, t_valid_s=t)
         admit(self.samples, fix, self.limits, self.counters)
 
     def _rangefinder(self, m, t: float) -> None:
