@@ -36,6 +36,7 @@ from . import LogData, gps_reference, reference_from_rows, sort_samples
 SOURCE = "ulog"
 TOPICS = ("sensor_combined", "vehicle_gps_position", "sensor_gps", "vehicle_attitude",
           "vehicle_global_position", "vehicle_local_position")
+_FIX_2D, _FIX_3D = 2, 3           # PX4 fix_type, numbered as MAVLink's GPS_FIX_TYPE
 
 
 def _col(d: dict, *names, default=None):
@@ -97,14 +98,14 @@ def _gps_samples(d: dict, src: str, geoid_undulation_m: float, limits: Limits,
             v = (float(vel[0][i]), float(vel[1][i]), float(vel[2][i]))
         ti, ft = float(t[i]), int(fix[i])
         sample = GnssFix(
-            t_device_s=ti, t_rx_s=ti, source=src, valid=ft >= 3,
+            t_device_s=ti, t_rx_s=ti, source=src, valid=ft >= _FIX_3D,
             lat_rad=math.radians(float(lat[i])), lon_rad=math.radians(float(lon[i])), h_m=h,
             h_msl_m=float(h_msl[i]), v_ned_mps=v,
             sigma_h_m=float(eph[i]) / math.sqrt(2.0) if eph is not None else None,
             sigma_v_m=float(epv[i]) if epv is not None else None,
             sigma_vel_mps=float(s_acc[i]) if s_acc is not None else None,
             fix_type=ft, num_sats=int(sats[i]) if sats is not None else None,
-            ready=ft >= 2, t_valid_s=ti)
+            ready=ft >= _FIX_2D, t_valid_s=ti)
         admit(out, sample, limits, counters)
 
 
