@@ -30,12 +30,10 @@ def daemon_missing(config: Path) -> str | None:
     return None
 
 
-def terrain_note(config: Path, scn) -> str | None:
-    """A warning when the daemon's flat terrain is not the scenario's (its radar heights
-    would then be off by the difference), else None."""
-    from ..config import load_config
-
-    terrain = load_config(config).fusion.terrain
+def terrain_note(daemon_cfg, config: Path, scn) -> str | None:
+    """A warning when the daemon's flat terrain (``daemon_cfg``, loaded from ``config``) is
+    not the scenario's (its radar heights would then be off by the difference), else None."""
+    terrain = daemon_cfg.fusion.terrain
     want = scn.rvs.terrain_elevation_m
     if terrain.grid_file or abs(terrain.elevation_m - want) < 0.5:
         return None
@@ -44,12 +42,9 @@ def terrain_note(config: Path, scn) -> str | None:
             f"{want - terrain.elevation_m:+g} m")
 
 
-def fc_target(config: Path) -> str:
-    """The emulator's target: the daemon's flight-controller link from ``config``
-    (``udp:HOST:PORT`` there is ``udpout:HOST:PORT`` here)."""
-    from ..config import load_config
-
-    cfg = load_config(config)
+def fc_target(cfg, config: Path) -> str:
+    """The emulator's target: the flight-controller link of the daemon's configuration
+    ``cfg`` (loaded from ``config``; ``udp:HOST:PORT`` there is ``udpout:HOST:PORT`` here)."""
     name = cfg.output_link
     url = cfg.input(name).url if name else "udp:127.0.0.1:14550"
     scheme, _, rest = url.partition(":")
@@ -159,6 +154,7 @@ def run_demo(args) -> int:
     from sim_link.emulator import EmulatorConfig, PeerTimeout
     from sim_link.scenario import load_scenario
 
+    from ..config import load_config
     from .emulate import StatusPrinter, fc_behaviour, summary_lines
 
     config = Path(args.config)
@@ -169,7 +165,9 @@ def run_demo(args) -> int:
         return EXIT_NO_DAEMON
     out = Path(args.out)
     scn = load_scenario(args.scenario)
-    emu_cfg = EmulatorConfig(scenario=scn, seed=args.seed, speedup=args.speedup, target_url=fc_target(config),
+    daemon_cfg = load_config(config)
+    emu_cfg = EmulatorConfig(scenario=scn, seed=args.seed, speedup=args.speedup,
+                             target_url=fc_target(daemon_cfg, config),
                              wait_peer_s=args.wait_peer, require_peer=True, linger_s=1.0,
                              **fc_behaviour(args))
     hold = scn.initial.alignment_s if scn.trajectory.speed_mps == 0.0 else 0.0
@@ -180,7 +178,7 @@ def run_demo(args) -> int:
           f"(GNSS from {scn.timeline.gnss_on_s:.0f} s, lost for good at {scn.timeline.gnss_lost_s:.0f} s, then "
           f"radar altimeter + Doppler) at x{args.speedup:g}: about {flight_s / args.speedup / 60:.1f} min.",
           flush=True)
-    note = terrain_note(config, scn)
+    note = terrain_note(daemon_cfg, config, scn)
     if note:
         print(note, flush=True)
     daemon = Daemon(config, out / "daemon.log", out / "daemon_stats.json")
