@@ -26,7 +26,8 @@ from drivers.validation import G0_MPS2, Limits, admit
 _STX_V1 = 0xFE
 _STX_V2 = 0xFD
 _IFLAG_SIGNED = 0x01
-_SIGNATURE_LEN = 13
+_SIGNATURE_LEN = 13  # link id (1), timestamp (6, 10 us units), signature (6)
+_SIGNATURE_HASH_LEN = 6  # the signature: first 48 bits of SHA-256(key + frame up to it)
 _V1_OVERHEAD = 8  # MAVLink 1 header (6) + CRC (2), bytes
 _V2_OVERHEAD = 12  # MAVLink 2 header (10) + CRC (2), bytes, without the signature
 _MG_TO_MPS2 = G0_MPS2 * 1e-3
@@ -93,8 +94,8 @@ class _MavlinkDeframer(Deframer[mavlink.MAVLink_message]):
         if isinstance(msg, mavlink.MAVLink_unknown):
             return Reason.UNKNOWN_MESSAGE
         if self._key is not None and _signed(frame):
-            digest = hashlib.sha256(self._key + frame[:-6]).digest()[:6]
-            if digest != frame[-6:]:
+            digest = hashlib.sha256(self._key + frame[:-_SIGNATURE_HASH_LEN]).digest()[:_SIGNATURE_HASH_LEN]
+            if digest != frame[-_SIGNATURE_HASH_LEN:]:
                 return Reason.BAD_SIGNATURE
         return msg
 
@@ -217,8 +218,8 @@ class MavlinkCodec:
 
     def _fresh_signature(self, frame: bytearray, sysid: int, compid: int) -> bool:
         """Whether the (already verified) signature timestamp advances its stream: no replay."""
-        stream = (frame[-13], sysid, compid)
-        timestamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (frame[-_SIGNATURE_LEN], sysid, compid)  # link id
+        timestamp = int.from_bytes(frame[-_SIGNATURE_LEN + 1 : -_SIGNATURE_HASH_LEN], "little")
         if timestamp <= self._signature_ts.get(stream, -1):
             return False
         self._signature_ts[stream] = timestamp
