@@ -695,6 +695,16 @@ def _robust_limit(x, floor: float) -> float:
     return max(floor, 1.3 * float(np.percentile(x, 99.5))) if len(x) else floor
 
 
+def _difference_axis(ax, settled, floor: float, ylabel: str) -> None:
+    """A difference panel's y axis: symmetric about 0, spanning the settled differences
+    (see :func:`_robust_limit`; ``floor``: the least half-span, in the panel's unit), with
+    ``ylabel`` and a grid."""
+    lim = _robust_limit(settled, floor)
+    ax.set_ylim(-lim, lim)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+
+
 def write_plots(r: ReplayResult, out: Path) -> list[Path]:
     """PNG plots: ``track.png`` (north/east, m, of KNS, GPS, the autopilot and the outage
     baselines), ``position_vs_gps.png`` (KNS minus GPS, NED m, with the KNS 2-sigma band),
@@ -753,10 +763,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
             ax.fill_between(d["t_s"], -sg, sg, color="tab:red", alpha=0.15, lw=0,
                             label="KNS 2 sigma")
             ax.plot(d["t_s"], d["d_ned_m"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
-            lim = _robust_limit(d["d_ned_m"][m, k], 1.0)
-            ax.set_ylim(-lim, lim)
-            ax.set_ylabel(f"{name}, m")
-            ax.grid(alpha=0.3)
+            _difference_axis(ax, d["d_ned_m"][m, k], 1.0, f"{name}, m")
         axes[0].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{title}: position minus GPS (grey: GNSS withheld)")
         axes[-1].set_xlabel("time from log start, s")
@@ -769,10 +776,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
             if "d_v_ned_mps" in a:
                 ax.plot(a["t_s"], a["d_v_ned_mps"][:, k], lw=0.8, color="tab:blue",
                         label="KNS - autopilot", alpha=0.8)
-            lim = _robust_limit(d["d_v_ned_mps"][m, k], 0.3)
-            ax.set_ylim(-lim, lim)
-            ax.set_ylabel(f"v {name}, m/s")
-            ax.grid(alpha=0.3)
+            _difference_axis(ax, d["d_v_ned_mps"][m, k], 0.3, f"v {name}, m/s")
         axes[0].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{title}: velocity differences")
         axes[-1].set_xlabel("time from log start, s")
@@ -786,10 +790,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
             _shade_outages(ax, r.outages)
             ax.plot(a["t_s"], d[:, k], lw=0.8, color="tab:purple")
             ax.axhline(0.0, color="k", lw=0.5)
-            lim = _robust_limit(d[m, k], 2.0)
-            ax.set_ylim(-lim, lim)
-            ax.set_ylabel(f"{name}, deg")
-            ax.grid(alpha=0.3)
+            _difference_axis(ax, d[m, k], 2.0, f"{name}, deg")
         src = log.reference["autopilot_attitude"].source
         axes[0].set_title(f"{title}: attitude minus the autopilot's ({src})")
         axes[-1].set_xlabel("time from log start, s")
