@@ -122,10 +122,13 @@ def attitude_covariance(sol) -> np.ndarray:
     return p
 
 
-def pose_covariance(sol, R_fn: np.ndarray) -> np.ndarray:
+def pose_covariance(sol, R_fn: np.ndarray, p_psi: np.ndarray | None = None) -> np.ndarray:
     """6x6 covariance of (x, y, z in the output frame (m), roll, pitch, yaw (rad)); NaN
-    everywhere when the filter does not estimate position or attitude."""
-    p_pos, p_psi = np.asarray(sol.cov_pos_ned_m2), attitude_covariance(sol)
+    everywhere when the filter does not estimate position or attitude. ``p_psi``: the
+    :func:`attitude_covariance` of ``sol`` when already at hand."""
+    p_pos = np.asarray(sol.cov_pos_ned_m2)
+    if p_psi is None:
+        p_psi = attitude_covariance(sol)
     out = np.zeros((6, 6))
     if not (np.isfinite(p_pos).all() and np.isfinite(p_psi).all()):
         out[:] = np.nan
@@ -136,11 +139,15 @@ def pose_covariance(sol, R_fn: np.ndarray) -> np.ndarray:
     return out
 
 
-def velocity_covariance(sol, C_bn: np.ndarray, v_b, rate_sigma_radps: float) -> np.ndarray:
+def velocity_covariance(sol, C_bn: np.ndarray, v_b, rate_sigma_radps: float,
+                        p_psi: np.ndarray | None = None) -> np.ndarray:
     """6x6 covariance of (body-frame velocity (m/s), body rates (rad/s)): the NED velocity
     covariance rotated to the body, plus the attitude uncertainty's share
-    ``[v_b x] C_bn P_psi C_nb [v_b x]^T``; rates with ``rate_sigma_radps``."""
-    p_v, p_psi = np.asarray(sol.cov_vel_ned_m2ps2), attitude_covariance(sol)
+    ``[v_b x] C_bn P_psi C_nb [v_b x]^T``; rates with ``rate_sigma_radps``. ``p_psi``: the
+    :func:`attitude_covariance` of ``sol`` when already at hand."""
+    p_v = np.asarray(sol.cov_vel_ned_m2ps2)
+    if p_psi is None:
+        p_psi = attitude_covariance(sol)
     out = np.zeros((6, 6))
     if not np.isfinite(p_v).all():
         out[:] = np.nan
@@ -292,8 +299,9 @@ class MavlinkOutput:
         v_b = C_bn @ np.asarray(sol.v_n_mps)
         pos = self.local_position(sol)
         q = quat_mul(self._q_fn, sol.q_nb)
-        pose = pose_covariance(sol, self._R_fn)
-        vel = velocity_covariance(sol, C_bn, v_b, cfg.angular_rate_sigma_radps)
+        p_psi = attitude_covariance(sol)
+        pose = pose_covariance(sol, self._R_fn, p_psi)
+        vel = velocity_covariance(sol, C_bn, v_b, cfg.angular_rate_sigma_radps, p_psi)
         w = sol.omega_b_radps
         return self.mav.odometry_encode(
             time_usec, self.frame_id, self.child_frame_id, float(pos[0]), float(pos[1]),
