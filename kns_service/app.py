@@ -162,7 +162,8 @@ def sign_outputs(mav, inp: InputConfig, now_unix_s: float) -> bool:
 
 @dataclass
 class Link:
-    """One input at run time: its config, codec, fused kinds and processing counts."""
+    """One input at run time: its config, codec, fused kinds, the chunks processed and the
+    receive time of the last (monotonic s)."""
 
     cfg: InputConfig
     codec: object

@@ -251,7 +251,9 @@ _NOT_AN_AUTOPILOT = (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
 class StreamState:
     """Where one stream request stands: ``state`` pending / sent / accepted / refused /
     no_ack; ``result`` the MAV_RESULT name of the last ack; ``ack_rtt_s`` its round trip
-    (monotonic s); ``low`` whether a too-low rate is being reported."""
+    (monotonic s); ``settled_s`` when it was answered or given up (monotonic s; rates are
+    measured only over windows after it); ``low`` whether a too-low rate is being
+    reported."""
 
     spec: StreamSpec
     state: str = "pending"
@@ -264,7 +266,8 @@ class StreamState:
 @dataclass
 class _Command:
     """One command in the queue: its label, MAV_CMD, an encoder of the message given the
-    confirmation number, and the stream it asks for (None for other commands)."""
+    confirmation number, the stream it asks for (None for other commands), the sends so
+    far and the time of the last (monotonic s)."""
 
     label: str
     command: int
