@@ -26,6 +26,7 @@ from drivers.logs.tlog import tlog_records
 from drivers.counters import Counters
 from drivers.samples import GnssFix, ImuSample
 from kns_service.logreplay import ReplayOptions, load_fusion_config, replay_log
+from kns_service.replay import ReplayResult, tlog_chunks
 
 LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
 REAL_TLOG = LOGS / "arducopter-flight.tlog"
@@ -82,6 +83,19 @@ def test_records_resynchronise_after_garbage():
     assert [round(t - UNIX_T0_S, 3) for t, _, _ in recs] == [0.0, 0.1, 0.2]
     assert c.get("tlog/file", "garbage_bytes") == 6
     assert all(msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT for _, msgid, _ in recs)
+
+
+def test_daemon_replay_splits_records_as_the_reader_does():
+    enc = MavlinkEncoder(1, 1)
+    hb = enc.pack(enc.mav.heartbeat_encode(18, 8, 0, 0, 4))
+    buf = (_record(0.0, hb) + b"\xfe\x09junk" + _record(0.1, hb) + b"\x00\x13garbage\xfd"
+           + _record(0.2, hb) + b"\x00\x01")                 # two stretches and a short tail
+    res, c = ReplayResult(), Counters()
+    chunks = list(tlog_chunks(buf, res))
+    assert chunks == [(t, frame) for t, _, frame in tlog_records(buf, c)]
+    assert [round(t - UNIX_T0_S, 3) for t, _ in chunks] == [0.0, 0.1, 0.2]
+    assert res.corrupt_records == 2                             # a stretch once, not the tail
+    assert res.skipped_bytes == 6 + 10 + 2 == c.get("tlog/file", "garbage_bytes")
 
 
 def test_synthetic_tlog_reader(synthetic_tlog):
