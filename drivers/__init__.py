@@ -13,6 +13,9 @@ Layout (one module per concern):
     - ``nmea``        GGA, RMC, VTG, GST (pynmeagps), one fix per epoch.
     - ``kns_frames``  the KNS IMU and RVS serial frames (docs/protocols.md).
 - ``transports``   asyncio byte transports by URL: ``udp:``, ``udpout:``, ``tcp:``, ``serial:``.
+- ``logs``         recorded flight logs (DataFlash ``.bin``, MAVLink ``.tlog``, PX4 ``.ulg``)
+                   read into the same samples, plus the logs' GPS and autopilot solution as
+                   reference series; the tlog reader feeds its frames through ``mavlink``.
 
 Conventions: SI units, radians; body frame ``b`` FRD, navigation frame NED, RVS antenna
 frame ``a`` (x forward, z right); unit and frame in every field name. Times: ``t_device_s``

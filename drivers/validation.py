@@ -18,7 +18,7 @@ class Limits:
     max_f_mps2: float = 50.0 * G0_MPS2
     max_omega_radps: float = math.radians(2000.0)
     max_imu_dt_s: float = 1.0
-    min_fix_type: int = 3
+    min_fix_type: int = 3  # MAVLink GPS_FIX_TYPE (3: 3D fix)
     min_gnss_h_m: float = -1_000.0
     max_gnss_h_m: float = 50_000.0
     max_gnss_speed_mps: float = 1_000.0
