@@ -46,14 +46,16 @@ from .nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2, radii_scalar_m
 
 log = logging.getLogger(__name__)
 
+FLOOR_FIT_MIN_BINS = 3        # closed bins before the rate is fitted on the delay floor
+
 
 class ClockModel:
     """Device clock -> monotonic clock of one clock domain (see the module docstring).
 
     The rate: exponentially forgetting least squares on every pair at first; once the pairs
-    span three bins of ``bin_s`` (monotonic), least squares on the fastest pair of each of
-    the last ``tau_s / bin_s`` bins -- a slope of the delay floor, which a receiver falling
-    behind for a while (delays growing, then draining) does not tilt.
+    span ``FLOOR_FIT_MIN_BINS`` bins of ``bin_s`` (monotonic), least squares on the fastest
+    pair of each of the last ``tau_s / bin_s`` bins -- a slope of the delay floor, which a
+    receiver falling behind for a while (delays growing, then draining) does not tilt.
 
     ``tau_s``: memory of the rate fit, monotonic s; ``rise_s_per_s``: how
     fast the envelope may rise; ``jump_s``: a sample earlier than the envelope by more than
@@ -116,7 +118,7 @@ class ClockModel:
         if not self._n or restarted:
             self._start((t_dev_s, t_mono_s))
         x, y = t_dev_s - self._x0, t_mono_s - self._y0
-        if len(self._bins) < 3:                 # early: least squares on every pair
+        if len(self._bins) < FLOOR_FIT_MIN_BINS:     # early: least squares on every pair
             dy = y - self._y_last if self._n else 0.0
             lam = math.exp(-dy / self.tau_s) if dy > 0.0 else 1.0
             self._w = lam * self._w + 1.0
@@ -146,7 +148,7 @@ class ClockModel:
         if y - self._bin_start >= self.bin_s:
             self._bins.append(best)
             self._bin_start, self._bin_best = y, (x, y)
-            if len(self._bins) >= 3:
+            if len(self._bins) >= FLOOR_FIT_MIN_BINS:
                 n = len(self._bins)
                 mx = sum(p[0] for p in self._bins) / n
                 my = sum(p[1] for p in self._bins) / n
