@@ -24,6 +24,8 @@ import serial
 log = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
+READ_SIZE = 65536  # bytes asked of one TCP or serial read
+TCP_IDLE_TIMEOUT_S = 5.0  # default: a TCP connection silent this long is taken as lost
 
 
 class TransportClosed(ConnectionError):
@@ -221,7 +223,9 @@ class TcpTransport(_Reconnecting):
     max_tx_buffer = 1 << 20
     connect_timeout_s = 5.0
 
-    def __init__(self, url: str, host: str, port: int, *, idle_timeout_s: float | None = 5.0, **kwargs) -> None:
+    def __init__(
+        self, url: str, host: str, port: int, *, idle_timeout_s: float | None = TCP_IDLE_TIMEOUT_S, **kwargs
+    ) -> None:
         super().__init__(url, **kwargs)
         self._address = (host, port)
         self._idle_timeout_s = idle_timeout_s
@@ -232,7 +236,7 @@ class TcpTransport(_Reconnecting):
         self._writer = writer
         self._connected()
         try:
-            while data := await asyncio.wait_for(reader.read(65536), self._idle_timeout_s):
+            while data := await asyncio.wait_for(reader.read(READ_SIZE), self._idle_timeout_s):
                 self._deliver(data)
         except OSError as exc:  # TimeoutError included
             self.stats.errors += 1
@@ -295,7 +299,7 @@ class SerialTransport(_Reconnecting):
 
     def _readable(self) -> None:
         try:
-            data = os.read(self._fd, 65536)
+            data = os.read(self._fd, READ_SIZE)
         except BlockingIOError:
             return
         except OSError as exc:
@@ -333,7 +337,7 @@ def transport_for_url(
     *,
     clock: Clock = time.monotonic,
     backoff: Backoff = Backoff(),
-    tcp_idle_timeout_s: float | None = 5.0,
+    tcp_idle_timeout_s: float | None = TCP_IDLE_TIMEOUT_S,
 ) -> Transport:
     """An unopened transport for ``url`` (see the module docstring); ValueError if the URL is malformed."""
     scheme, _, rest = url.partition(":")
