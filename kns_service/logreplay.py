@@ -72,6 +72,11 @@ class Outage:
     def end_s(self) -> float:
         return self.start_s + self.duration_s
 
+    def contains(self, t_s):
+        """Whether time(s) ``t_s`` (s from the log start; a number or an array) lie in the
+        outage, ``start_s <= t_s < end_s``."""
+        return (t_s >= self.start_s) & (t_s < self.end_s)
+
     @classmethod
     def parse(cls, text: str) -> "Outage":
         """``"START:DURATION"`` in seconds, e.g. ``"60:30"``."""
@@ -355,7 +360,7 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
         rel = t - t0
         if not lo <= rel <= hi:
             continue
-        active = [k for k, o in enumerate(options.outages) if o.start_s <= rel < o.end_s]
+        active = [k for k, o in enumerate(options.outages) if o.contains(rel)]
         if isinstance(s, GnssFix) and active:
             continue                                  # withheld from KNS
         core.push(s, t)
@@ -440,7 +445,7 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         g_v = np.stack([g["v_n_mps"], g["v_e_mps"], g["v_d_mps"]], axis=-1)
         in_outage = np.zeros(len(tg), bool)
         for o in options.outages:
-            in_outage |= (tg >= o.start_s) & (tg < o.end_s)
+            in_outage |= o.contains(tg)
         out["gps"] = {"t_s": tg, "d_ned_m": np.column_stack([d_ne, k_h - g["h_m"]]),
                       "d_v_ned_mps": k_v - g_v, "sigma_ned_m": _interp(tg, tt, trace.sigma_ned_m),
                       "in_outage": in_outage, "settled": settled(tg)}
@@ -449,7 +454,7 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
             before = np.nonzero((tg < o.start_s) & np.isfinite(d_ne[:, 0]))[0]
             if len(before):
                 res.start_error_h_m = float(np.hypot(*d_ne[before[-1]]))
-            inside = np.nonzero((tg >= o.start_s) & (tg < o.end_s))[0]
+            inside = np.nonzero(o.contains(tg))[0]
             if base is None or len(inside) == 0 or len(base.t_s) < 2:
                 continue
             ti = tg[inside]
@@ -737,7 +742,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         for k, (o, base) in enumerate(zip(r.outages, r.dr_baselines)):
             if base is None or len(base.t_s) < 2:
                 continue
-            m = (tr.t_s >= o.outage.start_s) & (tr.t_s < o.outage.end_s)
+            m = o.outage.contains(tr.t_s)
             ax.plot(ke[m], kn[m], "-", lw=1.6, color="tab:orange",
                     label="KNS, GNSS withheld" if k == 0 else None)
             bn, be = ne(np.array(base.lat_rad), np.array(base.lon_rad))
