@@ -515,6 +515,9 @@ def _stats(x) -> dict:
             "p95": float(np.percentile(a, 95)), "n": int(len(x))}
 
 
+_REACHED_END_S = 1.0   # the solution reached the end: within this of the last IMU sample, s
+
+
 def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
     """The summary JSON of a replay (figures in m, m/s, deg)."""
     log, c = r.log, r.comparisons
@@ -527,7 +530,7 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
         "gnss_source": r.gnss_source, "gnss_rate_hz": measured_rate_hz(np.array(gnss_t)),
         "config": r.config_note, "window_s": r.window_s,
         "reached_end": bool(len(r.trace.t_s)) and bool(r.trace.t_s[-1] >= min(
-            imu_t[-1] - t_first, r.window_s[1] if r.window_s else np.inf) - 1.0),
+            imu_t[-1] - t_first, r.window_s[1] if r.window_s else np.inf) - _REACHED_END_S),
         "aligned_at_s": next((t for t, old, new, _ in r.transitions if old == "align"), None),
         "mode_transitions": [{"t_s": t, "from": o, "to": n, "reason": why}
                              for t, o, n, why in r.transitions],
