@@ -50,12 +50,13 @@ from drivers.codecs.ubx import UbxCodec
 from drivers.samples import TimeSync
 from drivers.transports import TransportClosed, UdpTransport, transport_for_url
 from drivers.counters import Reason
-from drivers.validation import G0_MPS2, Limits, StuckDetector
+from drivers.validation import Limits, StuckDetector
 
 from .autopilot import AutopilotLink, daemon_plan, describe
 from .calibration_store import CalibrationStore
 from .config import KINDS, DaemonConfig, InputConfig
 from .nav import calibration as nav_calibration
+from .nav.earth import G0_MPS2
 from .fusion import FusionCore
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
 from .mavlink_out import MavlinkOutput, sigma_h_v
