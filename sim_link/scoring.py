@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from kns_service.mavlink_out import from_upper_triangle
 from kns_service.modes import MODES
 from kns_service.nav import earth
 from kns_service.nav.attitude import attitude_error_psi, quat_to_dcm, wrap_pi
@@ -74,15 +75,6 @@ def mode_from_text(text: str) -> str | None:
             if word in MODES:
                 return word
     return None
-
-
-def upper_triangle_to_matrix(values) -> np.ndarray:
-    """The symmetric 6x6 matrix of MAVLink's 21-element row-major upper triangle."""
-    m = np.empty((6, 6))
-    iu = np.triu_indices(6)
-    m[iu] = np.asarray(values, dtype=float)[:21]
-    m.T[iu] = m[iu]
-    return m
 
 
 def positive_definite(m: np.ndarray) -> bool:
@@ -486,7 +478,7 @@ class Scorer:
             if not math.isfinite(x.pose_covariance[0]):
                 ck["pose_cov_unknown"] += 1
             else:
-                P = upper_triangle_to_matrix(x.pose_covariance)
+                P = from_upper_triangle(x.pose_covariance)
                 if not positive_definite(P):
                     ck["pose_cov_not_pd"] += 1
                 elif np.isfinite(e_pos[i]).all():
@@ -494,7 +486,7 @@ class Scorer:
             if not math.isfinite(x.velocity_covariance[0]):
                 ck["vel_cov_unknown"] += 1
             else:
-                V = upper_triangle_to_matrix(x.velocity_covariance)
+                V = from_upper_triangle(x.velocity_covariance)
                 if not positive_definite(V):
                     ck["vel_cov_not_pd"] += 1
                 else:

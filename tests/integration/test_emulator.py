@@ -19,12 +19,13 @@ from drivers.codecs.mavlink import MavlinkCodec
 from drivers.codecs.ubx import UbxCodec
 from drivers.counters import Reason
 from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+from kns_service.mavlink_out import from_upper_triangle
 from kns_service.nav import earth
 from kns_service.nav.attitude import euler_to_dcm, euler_to_quat
 from sim_link.emulator import (GPS_EPOCH_UNIX_S, GPS_MINUS_UTC_S, WEEK_S, Emulator, EmulatorConfig,
                                ground_hold)
 from sim_link.scenario import load_scenario
-from sim_link.scoring import ClockMap, mode_from_text, upper_triangle_to_matrix
+from sim_link.scoring import ClockMap, mode_from_text
 from sim_link.stream import SimulatedFlight
 
 HOLD_S = 3.0
@@ -614,7 +615,7 @@ def test_scoring_helpers():
     assert mode_from_text("KNS source fc/GPS_INPUT:0 lost") is None
     assert mode_from_text("GNSS lost") is None
     assert mode_from_text("KNS: accel fault") is None
-    m = upper_triangle_to_matrix(np.arange(21.0))
+    m = from_upper_triangle(np.arange(21.0))
     assert (m == m.T).all() and m[0, 5] == 5.0 and m[1, 1] == 6.0 and m[5, 5] == 20.0
     cm = ClockMap(slope_prior=10.0)
     cm.add(1.0, 100.0)
