@@ -135,7 +135,8 @@ def make_codec(inp: InputConfig):
             signing_key=m.signing_key(),
             require_signing=m.require_signing,
             raw_imu_scale=RawImuScale(m.raw_imu_accel_mps2_per_lsb, m.raw_imu_gyro_radps_per_lsb),
-            geoid_undulation_m=m.geoid_undulation_m)
+            geoid_undulation_m=m.geoid_undulation_m,
+            datagrams=inp.url.startswith("udp"))
         return MavlinkCodec(inp.name, config=mcfg, limits=limits)
     if inp.protocol == "kns-frames":
         return KnsFrameCodec(inp.name, limits=limits)

@@ -21,15 +21,20 @@ class Deframer(Generic[FrameT]):
     scan resumes where the check ends, so such bytes never hide the next frame. Every
     discarded byte is counted as ``garbage_bytes`` on ``source``.
 
+    With ``datagrams`` every ``push`` is one whole datagram (UDP): a candidate still
+    incomplete at its end can never complete, so it is counted ``truncated`` and dropped
+    there, and bytes of a bad frame never reach into the next datagram.
+
     Subclasses set ``start`` (a compiled pattern of the start bytes) and implement
     ``_length`` and ``_check``.
     """
 
     start: re.Pattern[bytes]
 
-    def __init__(self, source: str, counters: Counters) -> None:
+    def __init__(self, source: str, counters: Counters, datagrams: bool = False) -> None:
         self._source = source
         self._counters = counters
+        self._datagrams = datagrams
         self._buf = bytearray()
         self._covered = 0  # bytes at the buffer head belonging to the last accepted frame
 
@@ -102,6 +107,12 @@ class Deframer(Generic[FrameT]):
             pos = covered - self._tail(result)
         del buf[:pos]
         self._covered = max(0, covered - pos)
+        if self._datagrams and len(buf) > self._covered:
+            self._counters.reject(self._source, Reason.TRUNCATED)
+            garbage += len(buf) - self._covered
+        if self._datagrams:
+            buf.clear()
+            self._covered = 0
         if garbage:
             self._counters.reject(self._source, Reason.GARBAGE_BYTES, garbage)
         return frames

@@ -58,6 +58,7 @@ class MavlinkConfig:
     signing_key: bytes | None = None
     require_signing: bool = False
     raw_imu_scale: RawImuScale = RawImuScale()
+    datagrams: bool = False                  # each feed() is one whole datagram (UDP)
     geoid_undulation_m: float = 0.0
 
 
@@ -79,8 +80,9 @@ def frame_length(buf: bytes | bytearray, i: int) -> int:
 class _MavlinkDeframer(Deframer[mavlink.MAVLink_message]):
     start = re.compile(b"[\xfd\xfe]")
 
-    def __init__(self, source: str, counters: Counters, mav: mavlink.MAVLink, key: bytes | None) -> None:
-        super().__init__(source, counters)
+    def __init__(self, source: str, counters: Counters, mav: mavlink.MAVLink, key: bytes | None,
+                 datagrams: bool = False) -> None:
+        super().__init__(source, counters, datagrams)
         self._mav = mav
         self._key = key
 
@@ -140,7 +142,8 @@ class MavlinkCodec:
         self.limits = limits
         self.counters = counters if counters is not None else Counters()
         self.observer = observer
-        self._deframer = _MavlinkDeframer(source, self.counters, mavlink.MAVLink(None), config.signing_key)
+        self._deframer = _MavlinkDeframer(source, self.counters, mavlink.MAVLink(None), config.signing_key,
+                                          config.datagrams)
         self._seq: dict[tuple[int, int], int] = {}
         self._last_frame: dict[tuple[int, int], bytes] = {}
         self._signature_ts: dict[tuple[int, int, int], int] = {}

@@ -282,3 +282,21 @@ def test_encoder_round_trip_every_sample_type():
     assert (d.vx_a_mps, d.vz_a_mps, d.quality) == (50.0, -2.0, 200)
     assert (t.tc1_ns, t.ts1_ns) == (0, 99)
     assert codec.counters.get("fc", Reason.LOST_FRAMES) == 0
+
+
+def test_datagram_codec_keeps_a_bad_frame_inside_its_datagram():
+    """Over UDP each datagram is whole: a start byte inside a rejected frame cannot take
+    in the next datagram's frame, so every bad frame is counted as itself."""
+    key = bytes(range(32))
+    good = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    good.signing.secret_key, good.signing.sign_outgoing = key, True
+    bad = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    bad.signing.secret_key, bad.signing.sign_outgoing = bytes(32), True
+    codec = MavlinkCodec("fc", config=MavlinkConfig(signing_key=key, datagrams=True))
+    # a datagram ending in a start byte whose header promises more than it holds
+    codec.feed(bad.timesync_encode(0, 1).pack(bad) + b"\xfd\x20\x00", 0.0)
+    assert codec.pending_bytes == 0
+    out = codec.feed(good.timesync_encode(0, 2).pack(good), 0.1)
+    assert [type(x) for x in out] == [TimeSync]
+    assert codec.counters.get("fc", "bad_signature") == 1
+    assert codec.counters.get("fc", "truncated") == 1

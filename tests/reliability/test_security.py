@@ -116,12 +116,7 @@ def test_signing_source_ids_and_bind_addresses(tmp_path):
     assert rc == 0, daemon.log()[-2000:]
     codecs = daemon.stats()["codecs"]
     assert codecs["fc"].get("unsigned") == 5
-    # another key (5) and the replay (1). The byte scan after a rejected frame may meet a
-    # start byte in its random signature whose declared length takes in the next bad frame:
-    # that one is then counted as truncated instead (a good frame is never taken in).
-    fc = codecs["fc"]
-    assert fc.get("bad_signature", 0) + fc.get("truncated", 0) == 5 + 1, fc
-    assert fc.get("bad_signature", 0) >= 5, fc
+    assert codecs["fc"].get("bad_signature") == 5 + 1              # another key; the replay
     assert codecs["fc"].get("bad_source") == 10                    # system 2; component 5
     assert codecs["fc/TIMESYNC"]["accepted"] == 5
     log = daemon.log()
