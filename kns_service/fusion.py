@@ -11,6 +11,7 @@ import numpy as np
 
 from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 
+from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
 from .aiding.rvs_control import RvsControl
@@ -144,6 +145,7 @@ class FusionCore:
                          "rvs_invalid": 0, "rvs_before_align": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
+        self.drag: DragControl | None = None
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -232,6 +234,8 @@ class FusionCore:
             return
         self.filter.propagate(dth[None], dv[None], dt)
         self.filter.t_s = t_s
+        if self.drag is not None:
+            self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
@@ -271,6 +275,8 @@ class FusionCore:
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"
         self.gnss = GnssControl(fcfg, 1, heading_unknown=a.heading_source == "gnss")
         self.rvs = RvsControl(fcfg, 1, self.terrain)
+        if "wind" in self.filter.layout:
+            self.drag = DragControl(fcfg.drag, h)
         self.modes.aligned(t_s, how)
 
     def _push_gnss(self, fix: GnssFix, t_s: float) -> None:

@@ -43,6 +43,7 @@ from .nav.strapdown import NavState, RateIntegrator, Strapdown
 PROFILE_DIR = Path(__file__).resolve().parent.parent / "config" / "imu_profiles"
 DEFAULT_PROFILE = "consumer-mems"
 HEADING_CHOICES = ("autopilot", "config", "gnss", "gyrocompass")
+VEHICLE_CHOICES = ("auto", "multirotor", "other")
 
 
 # --- configuration -----------------------------------------------------------------------
@@ -102,7 +103,10 @@ class ReplayOptions:
     ``gnss_delay_s``: a GNSS fix is valid this long before its log time (both position and
     velocity; the filter's own latency state handles the velocity's extra delay).
     ``window_s``: replay only the samples from ``window_s[0]`` to ``window_s[1]`` s after
-    the log start (None: the whole log)."""
+    the log start (None: the whole log).
+    ``vehicle``: ``multirotor`` fuses the rotor-drag model (aiding.drag), ``other`` does
+    not, ``auto`` = multirotor when the log says so (firmware or MAV_TYPE) or the
+    configuration enables it."""
 
     imu_source: str | None = None
     gnss_source: str | None = None
@@ -111,6 +115,7 @@ class ReplayOptions:
     settle_s: float = 10.0
     gnss_delay_s: float = 0.0
     window_s: tuple[float, float] | None = None
+    vehicle: str = "auto"
 
 
 def measured_rate_hz(times_s: np.ndarray) -> float:
@@ -168,7 +173,16 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
         align = replace(align, heading_source=options.heading)
     elif options.heading != "config":
         raise ValueError(f"heading {options.heading!r}: expected one of {HEADING_CHOICES}")
-    return replace(cfg, imu_rate_hz=rate, alignment=align), note
+    if options.vehicle not in VEHICLE_CHOICES:
+        raise ValueError(f"vehicle {options.vehicle!r}: expected one of {VEHICLE_CHOICES}")
+    fcfg = cfg.filter
+    drag = {"multirotor": True, "other": False}.get(
+        options.vehicle, fcfg.drag.enabled or log.meta.get("vehicle") == "multirotor")
+    drag = drag and fcfg.mode == "full"
+    note["vehicle"] = log.meta.get("vehicle") if options.vehicle == "auto" else options.vehicle
+    note["rotor_drag"] = drag
+    fcfg = replace(fcfg, drag=replace(fcfg.drag, enabled=drag))
+    return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note
 
 
 # --- the replay ---------------------------------------------------------------------------

@@ -148,6 +148,22 @@ def gps_reference(fixes: list[GnssFix],
     return reference_from_rows("gps", fixes[0].source if fixes else "", rows)
 
 
+# MAVLink MAV_TYPE -> the vehicle class a replay needs (the rotor-drag model is for
+# multirotors only): QUADROTOR, HEXAROTOR, OCTOROTOR, TRICOPTER, DODECAROTOR, DECAROTOR
+_MULTIROTOR_MAV_TYPES = {2, 13, 14, 15, 29, 35}
+_FIXED_WING_MAV_TYPE = 1
+
+
+def vehicle_from_mav_type(mav_type) -> str | None:
+    """``multirotor``, ``fixed_wing`` or ``other`` for a MAVLink MAV_TYPE; None if unknown."""
+    if mav_type is None:
+        return None
+    t = int(mav_type)
+    if t in _MULTIROTOR_MAV_TYPES:
+        return "multirotor"
+    return "fixed_wing" if t == _FIXED_WING_MAV_TYPE else "other"
+
+
 LOG_SUFFIXES = (".bin", ".tlog", ".ulg")
 
 

@@ -189,11 +189,21 @@ class _DataflashDecoder:
                          if msg.startswith(("ArduCopter", "APM:", "ArduPlane", "ArduRover",
                                             "ArduSub"))), None)
         meta = {"format": "dataflash", "firmware": firmware, "params": self.params,
+                "vehicle": _vehicle(firmware),
                 "autopilot_estimator": ekf or "DCM",
                 "gnss_antenna_b_m": tuple(self.params.get(f"GPS_POS1_{a}",
                                                           self.params.get(f"GPS_POS_{a}", 0.0))
                                           for a in "XYZ")}
         return LogData(path, "dataflash", "device", samples, reference, self.counters, meta)
+
+
+def _vehicle(firmware: str | None) -> str | None:
+    """The vehicle class from the firmware banner (ArduCopter: multirotor, unless Heli)."""
+    if firmware is None:
+        return None
+    if firmware.startswith(("ArduCopter", "APM:Copter")):
+        return "other" if "heli" in firmware.lower() else "multirotor"
+    return "fixed_wing" if firmware.startswith("ArduPlane") else "other"
 
 
 def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float = 3.0,

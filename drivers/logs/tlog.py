@@ -31,7 +31,7 @@ from drivers.counters import Counters, Reason
 from drivers.samples import GnssFix
 from drivers.validation import Limits
 
-from . import LogData, gps_reference, reference_from_rows, sort_samples
+from . import LogData, gps_reference, reference_from_rows, sort_samples, vehicle_from_mav_type
 
 SOURCE = "tlog"
 FILE_SOURCE = "tlog/file"        # record-level counts (bytes between records), apart from
@@ -40,7 +40,7 @@ _STX_V1, _STX_V2 = 0xFE, 0xFD
 _TIMESTAMP_LEN = 8                # bytes of a record's big-endian receive time (us)
 _MAX_TIMESTAMP_STEP_S = 3 * 24 * 3600.0      # as pymavlink: a jump beyond this is garbage
 _REFERENCE_IDS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
-                  mavlink.MAVLINK_MSG_ID_PARAM_VALUE}
+                  mavlink.MAVLINK_MSG_ID_PARAM_VALUE, mavlink.MAVLINK_MSG_ID_HEARTBEAT}
 
 
 def _frame_at(buf: bytes, i: int) -> tuple[int, int] | None:
@@ -126,6 +126,7 @@ def read_tlog(path, *, geoid_undulation_m: float = 0.0, limits: Limits = Limits(
     mav = mavlink.MAVLink(None)
     samples, pos_rows, vel_rows, att_rows = [], [], [], []
     params: dict[str, float] = {}
+    mav_type = None                                    # of the first autopilot heartbeat
     buf = p.read_bytes()
     for t, msgid, frame in tlog_records(buf, counters):
         samples.extend(codec.feed(frame, t))
@@ -146,6 +147,9 @@ def read_tlog(path, *, geoid_undulation_m: float = 0.0, limits: Limits = Limits(
             att_rows.append((t, m.roll, m.pitch, m.yaw))
         elif kind == "PARAM_VALUE":
             params[m.param_id.rstrip("\x00")] = float(m.param_value)
+        elif (kind == "HEARTBEAT" and mav_type is None
+              and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
+            mav_type = m.type
     time_of = lambda s: s.t_rx_s  # noqa: E731 - the tlog timeline
     samples = sort_samples(samples, time_of)
     reference = {}
@@ -158,5 +162,6 @@ def read_tlog(path, *, geoid_undulation_m: float = 0.0, limits: Limits = Limits(
               reference_from_rows("autopilot_position", "GLOBAL_POSITION_INT", pos_rows)):
         if s is not None:
             reference[s.name] = s
-    meta = {"format": "tlog", "params": params, "pending_bytes_at_end": codec.pending_bytes}
+    meta = {"format": "tlog", "params": params, "vehicle": vehicle_from_mav_type(mav_type),
+            "pending_bytes_at_end": codec.pending_bytes}
     return LogData(p, "tlog", "rx", samples, reference, counters, meta)

@@ -31,7 +31,7 @@ from drivers.counters import Counters, Reason
 from drivers.samples import GnssFix, ImuSample, Sample
 from drivers.validation import Limits, admit
 
-from . import LogData, gps_reference, reference_from_rows, sort_samples
+from . import LogData, gps_reference, reference_from_rows, sort_samples, vehicle_from_mav_type
 
 SOURCE = "ulog"
 TOPICS = ("sensor_combined", "vehicle_gps_position", "sensor_gps", "vehicle_attitude",
@@ -165,6 +165,8 @@ def read_ulog(path, *, geoid_undulation_m: float = 0.0, limits: Limits = Limits(
         reference["gps"] = g
     reference = {k: v for k, v in reference.items() if v is not None}
     info = ulog.msg_info_dict
-    meta = {"format": "ulog", "params": dict(ulog.initial_parameters),
+    params = dict(ulog.initial_parameters)
+    meta = {"format": "ulog", "params": params, "vehicle": vehicle_from_mav_type(
+                params.get("MAV_TYPE")),
             "firmware": " ".join(str(info[k]) for k in ("sys_name", "ver_sw") if k in info) or None}
     return LogData(p, "ulog", "device", samples, reference, counters, meta)

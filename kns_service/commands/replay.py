@@ -62,7 +62,8 @@ def replay_flight_log(args) -> dict:
     log = read_log(args.log, geoid_undulation_m=args.geoid_undulation)
     options = ReplayOptions(imu_source=args.imu, gnss_source=args.gnss,
                             outages=tuple(args.gnss_outage or ()), heading=args.heading,
-                            gnss_delay_s=args.gnss_delay, window_s=args.window)
+                            gnss_delay_s=args.gnss_delay, window_s=args.window,
+                            vehicle=args.vehicle)
     result = replay_log(log, cfg, options)
     result.summary["config"]["file"] = str(config_file)
     paths = write_outputs(result, args.out, plots=not args.no_plots)
@@ -158,7 +159,7 @@ def run_replay(args) -> int:
 
 
 def register(sub) -> None:
-    from ..logreplay import HEADING_CHOICES, profile_names
+    from ..logreplay import HEADING_CHOICES, VEHICLE_CHOICES, profile_names
 
     p = sub.add_parser(
         "replay", help="replay a flight log (.bin, .tlog, .ulg) or a KNS recording",
@@ -179,6 +180,10 @@ def register(sub) -> None:
                    help="initial heading: the autopilot's yaw at the start (default; KNS "
                         "reads no magnetometer), the configured one, from GNSS velocity "
                         "in motion, or gyrocompassing")
+    p.add_argument("--vehicle", choices=VEHICLE_CHOICES, default="auto",
+                   help="multirotor: fuse the rotor-drag model (the accelerometer as an "
+                        "air-velocity sensor); other: do not; auto (default): as the log's "
+                        "firmware or MAV_TYPE says")
     p.add_argument("--gnss-delay", type=float, default=0.0, metavar="S",
                    help="GNSS fixes are valid S seconds before their log time (default 0)")
     p.add_argument("--geoid-undulation", type=float, default=0.0, metavar="M",

@@ -10,6 +10,10 @@ Quantities (one realization; the state block, the estimate it lives in, its unit
     gamma     RVS antenna misalignment (small angles)        rad     est.extra["gamma"]
     tau_rvs   RVS (Doppler) velocity latency                 s       est.extra["tau_rvs"]
     k_rvs     Doppler scale factor error                     -       est.extra["k_rvs"]
+    drag_mu   rotor-drag coefficient, body x, y              1/s     est.extra["drag_mu"]
+    drag_c    rotor-drag model constant, body x, y           m/s^2   est.extra["drag_c"]
+
+(The wind is weather, not calibration: it is not kept.)
 
 A calibration is ``{block: {"value": [...], "sigma": [...]}}`` with the filter's 1-sigma
 (square roots of the covariance diagonal) beside each value. Pure: no I/O.
@@ -28,6 +32,8 @@ CALIBRATION_BLOCKS = {
     "gamma": ("extra", "gamma"),
     "tau_rvs": ("extra", "tau_rvs"),
     "k_rvs": ("extra", "k_rvs"),
+    "drag_mu": ("extra", "drag_mu"),
+    "drag_c": ("extra", "drag_c"),
 }
 
 

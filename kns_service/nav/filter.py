@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..aiding.drag import DragConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
 from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
@@ -28,6 +29,7 @@ PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
 FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
 PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
 FULL_RVS_BLOCKS = ("gamma", "tau_rvs", "k_rvs")
+DRAG_BLOCKS = ("wind", "drag_mu", "drag_c")
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,7 @@ class FilterConfig:
     rvs_use_altitude: bool = param(True, doc="fuse the radar height (needs position states)")
     doppler: DopplerConfig = param(default_factory=DopplerConfig)
     radar_altitude: RadarAltitudeConfig = param(default_factory=RadarAltitudeConfig)
+    drag: DragConfig = param(default_factory=DragConfig)
     model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
     initial: InitialSigma = param(default_factory=InitialSigma)
 
@@ -81,7 +84,8 @@ class FilterConfig:
         extra = (("sg", "sa") if self.scale_factors else ()) + (
             ("mg",) if self.gyro_misalignment else ())
         rvs = FULL_RVS_BLOCKS if self.rvs_states else ()
-        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs
+        drag = DRAG_BLOCKS if self.drag.enabled else ()
+        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag
 
     @classmethod
     def paper(cls) -> "FilterConfig":
@@ -133,11 +137,15 @@ class NavFilter:
         self.x = np.zeros((B, self.layout.n))
         self.P = np.broadcast_to(self._initial_P(), (B, self.layout.n, self.layout.n)).copy()
         self.q_psd = noise_psd(self.layout, cfg.model)
+        if "wind" in self.layout:
+            self.q_psd[self.layout["wind"]] = cfg.drag.wind_psd_m2ps3
         self.est = SensorEstimates(np.zeros((B, 3)), np.zeros((B, 3)), np.zeros((B, 3)),
                                    np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s),
                                    {"mg": np.zeros((B, 6)), "gamma": np.zeros((B, 3)),
                                     "tau_rvs": np.full((B, 1), cfg.doppler.latency_s),
-                                    "k_rvs": np.zeros((B, 1))})
+                                    "k_rvs": np.zeros((B, 1)), "wind": np.zeros((B, 2)),
+                                    "drag_mu": np.tile(cfg.drag.mu_per_s, (B, 1)),
+                                    "drag_c": np.zeros((B, 2))})
         # what the GNSS latency is reset to at an in-motion heading alignment (value s,
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
@@ -182,6 +190,9 @@ class NavFilter:
         put("gamma", [s.gamma_rad] * 3)
         put("tau_rvs", s.tau_rvs_s)
         put("k_rvs", s.k_rvs)
+        put("wind", [self.cfg.drag.wind_sigma_mps] * 2)
+        put("drag_mu", [self.cfg.drag.mu_sigma_per_s] * 2)
+        put("drag_c", [self.cfg.drag.offset_sigma_mps2] * 2)
         put("gnss_pb", [m.gnss_pos_sys_h_sigma_m, m.gnss_pos_sys_h_sigma_m,
                         m.gnss_pos_sys_v_sigma_m])
         if "gnss_pc" in L:
@@ -352,7 +363,7 @@ class NavFilter:
             e.accel_scale = e.accel_scale + x[:, L["sa"]]
         if "tau_gnss" in L:
             e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
-        for name in ("mg", "gamma", "tau_rvs", "k_rvs"):
+        for name in ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS:
             if name in L:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
         if "mg" in L:

@@ -1,0 +1,112 @@
+"""Multirotor rotor-drag model: the accelerometer as an air-velocity sensor (docs/drag.md).
+
+A multirotor's thrust is along its body z axis, so the horizontal body components of its
+specific force are the rotor drag, proportional to the air-relative body velocity:
+
+    f_b,xy = -diag(mu) [C_bn (v_n - w_n)]_xy + c + noise
+
+with mu (1/s) the drag coefficient per body axis, w_n the horizontal wind (NE, m/s) and c
+(m/s^2) the constant part (thrust axis vs IMU axes, body-fixed aerodynamics). The
+measurement is the compensated specific force averaged over a window, against the INS
+velocity and attitude at the window's middle. With the estimates (mu^, w^, c^), the
+residuals x_mu = mu - mu^, x_w = w - w^, x_c = c - c^ and M = diag(mu^) [C_bn^]_xy,
+z = f^ - f_meas is to first order:
+
+    dz/d(dv)  = -M              dz/d(psi) = M [(v_n - w_n) x]
+    dz/d(w)   = -M[:, NE]       dz/d(mu)  = diag(v_rel_b,xy)
+    dz/d(c)   = -I              dz/d(ba)  = -I (x, y)    dz/d(sa) = -diag(f_b,xy)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..configschema import param
+from ..nav.attitude import quat_to_dcm, skew
+
+
+@dataclass(frozen=True)
+class DragConfig:
+    """The filter's belief about a multirotor's rotor drag (off for other vehicles)."""
+
+    enabled: bool = param(False, doc="fuse the rotor-drag model (multirotors only)")
+    window_s: float = param(0.2, min=0.02, max=2.0, unit="s",
+                            doc="the accelerometer is averaged over this; one update each")
+    sigma_mps2: float = param(1.0, min=0.001, unit="m/s^2",
+                              doc="1 sigma of the window mean about the model, per axis "
+                                  "(vibration, gusts, unmodelled aerodynamics; about twice "
+                                  "the scatter, which is correlated over seconds)")
+    mu_per_s: tuple[float, float] = param((0.2, 0.2), min=0.0, max=5.0, unit="1/s",
+                                          doc="nominal drag coefficient, body x and y")
+    mu_sigma_per_s: float = param(0.1, min=0.0, unit="1/s")
+    offset_sigma_mps2: float = param(0.3, min=0.0, unit="m/s^2",
+                                     doc="constant part c (thrust axis vs IMU axes)")
+    wind_sigma_mps: float = param(3.0, min=0.0, unit="m/s", doc="initial wind, per axis")
+    wind_psd_m2ps3: float = param(0.01, min=0.0, unit="(m/s)^2/s", doc="wind random walk")
+    min_height_m: float = param(1.0, min=0.0, unit="m",
+                                doc="airborne (fused) while this far above the alignment "
+                                    "height; judged only while the height is GNSS-aided")
+
+
+def drag_measurement(nav, layout, t_s: float, f_b_mps2, cfg: DragConfig):
+    """(innovation (B,2), H (B,2,n), R (B,2,2)) of the compensated specific force f_b
+    (B, 3) m/s^2 averaged over the window centred on t_s."""
+    mu = nav.est.extra["drag_mu"]
+    w_n = np.zeros((nav.B, 3))
+    w_n[:, :2] = nav.est.extra["wind"]
+    v_n, _, _, q = nav.history_at(np.full(nav.B, t_s), with_attitude=True)
+    C_bn = np.swapaxes(quat_to_dcm(q), -1, -2)
+    v_rel_n = v_n - w_n
+    v_rel_b = np.einsum("bij,bj->bi", C_bn, v_rel_n)
+    f_hat = -mu * v_rel_b[:, :2] + nav.est.extra["drag_c"]
+    z = f_hat - np.asarray(f_b_mps2, float)[:, :2]
+    M = mu[:, :, None] * C_bn[:, :2, :]
+    B, eye = nav.B, np.broadcast_to(np.eye(2), (nav.B, 2, 2))
+    H = np.zeros((B, 2, layout.n))
+    H[:, :, layout["dv"]] = -M
+    H[:, :, layout["psi"]] = M @ skew(v_rel_n)
+    H[:, :, layout["wind"]] = -M[:, :, :2]
+    H[:, :, layout["drag_mu"]] = eye * v_rel_b[:, None, :2]
+    H[:, :, layout["drag_c"]] = -eye
+    if "ba" in layout:
+        H[:, :, layout["ba"].start:layout["ba"].start + 2] = -eye
+    if "sa" in layout:
+        H[:, :, layout["sa"].start:layout["sa"].start + 2] = -eye * np.asarray(
+            f_b_mps2, float)[:, None, :2]
+    R = np.broadcast_to(np.eye(2) * cfg.sigma_mps2**2, (B, 2, 2))
+    return z, H, R
+
+
+class DragControl:
+    """Windows of the raw IMU increments and when to fuse them: airborne only, judged by
+    the height above the alignment height while it is aided, kept while it is not (an
+    unaided INS height drifts by metres in seconds)."""
+
+    def __init__(self, cfg: DragConfig, h0_m: float):
+        self.cfg = cfg
+        self.h0_m = h0_m              # height at alignment: the ground
+        self.airborne = False
+        self.fused = 0
+        self.rejected = 0
+        self._dv = np.zeros(3)
+        self._t = 0.0
+
+    def push(self, filt, dv_b_mps, dt_s: float, height_aided: bool) -> None:
+        """One IMU interval ending at ``filt.t_s`` (raw increments); an update each full
+        window while airborne."""
+        if height_aided:
+            self.airborne = filt.ins.state.h_m[0] - self.h0_m >= self.cfg.min_height_m
+        self._dv += dv_b_mps
+        self._t += dt_s
+        if self._t < self.cfg.window_s - 1e-9:
+            return
+        t_mid, T, dv = filt.t_s - 0.5 * self._t, self._t, self._dv
+        self._dv, self._t = np.zeros(3), 0.0
+        if not self.airborne:
+            return
+        _, dv_c = filt.compensate(np.zeros((1, 3)), dv[None], T)
+        z, H, R = drag_measurement(filt, filt.layout, t_mid, dv_c / T, self.cfg)
+        status = filt.apply_update("drag", z, H, R)
+        self.fused += int(status.accepted[0])
+        self.rejected += int(status.rejected_gate[0])
