@@ -83,16 +83,16 @@ def test_drag_control_fuses_airborne_only_and_keeps_the_decision_unaided(
     on_ground = DragControl(cfg, h0_m=h - 0.5)           # 0.5 m above the ground: landed
     for _ in range(steps):
         on_ground.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=True)
-    assert not on_ground.airborne and on_ground.fused + on_ground.rejected == 0
+    assert not on_ground.airborne and on_ground.updates == 0
     flying = DragControl(cfg, h0_m=h - 50.0)
     for _ in range(steps):
         flying.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=True)
-    assert flying.airborne and flying.fused + flying.rejected == 1
+    assert flying.airborne and flying.updates == 1
     # an unaided INS height says nothing: the last decision holds
     flying.h0_m = h + 10.0
     for _ in range(steps):
         flying.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=False)
-    assert flying.airborne and flying.fused + flying.rejected == 2
+    assert flying.airborne and flying.updates == 2
 
 
 def test_drag_calibration_carries_over_a_restart_but_not_the_wind(paper_gnss_trajectory):

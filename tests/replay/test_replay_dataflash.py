@@ -6,8 +6,10 @@ the ArduCopter 3.1.3 log (50 Hz IMU, GPS without GPA, DCM attitude only),
 WHEN they are read and replayed with the consumer-mems profile,
 THEN the records map to samples and references with the log's units and times; KNS runs
 to the end, stays within a fraction of a metre of GPS, within about a degree of the
-autopilot's roll and pitch; and at the end of every 30 s outage in flight it is closer to
-GPS than a plain dead reckoning from the same state (docs/real_logs.md has the figures).
+autopilot's roll and pitch; and at the end of every 30 s outage in flight it is several
+times closer to GPS than a plain dead reckoning from the same state, the rotor-drag model
+(docs/drag.md) holding the velocity that the inertial solution alone loses
+(docs/real_logs.md has the figures).
 """
 from __future__ import annotations
 
@@ -77,6 +79,7 @@ def test_reader_344_samples_and_references(log344):
     assert ref["autopilot_attitude"].attrs == {"frame": "imu"}
     assert np.degrees(ref["autopilot_attitude"]["yaw_rad"][0]) == pytest.approx(269.3, abs=0.01)
     assert log344.meta["firmware"].startswith("APM:Copter V3.4.4")
+    assert log344.meta["vehicle"] == "multirotor"
     assert log344.counters.total("garbage_bytes") == 0
 
 
@@ -162,10 +165,13 @@ def test_344_outages_kns_beats_dead_reckoning(run344):
     kns = np.array([o["kns_drift_h_m"] for o in outs])
     dr = np.array([o["dr_drift_h_m"] for o in outs])
     assert all(o["t_eval_s"] > o["start_s"] + 29.0 for o in outs)
-    assert (kns < 0.9 * dr).all(), (kns, dr)                  # measured 134/257, 63/213, 104/131
-    assert kns.sum() < 0.65 * dr.sum()
-    assert (kns < 200.0).all()
+    assert (kns < 0.25 * dr).all(), (kns, dr)                 # measured 15/255, 10/184, 6/105
+    assert kns.sum() < 0.15 * dr.sum()
+    assert (kns < 40.0).all()
     assert all(o["start_error_h_m"] < 1.0 for o in outs)
+    s = run344.summary
+    assert s["config"]["vehicle"] == "multirotor" and s["config"]["rotor_drag"]
+    assert s["fusion_counters"]["drag"] > 300                 # 5 a second while airborne
 
 
 def test_313_with_gnss_tracks_gps_and_the_dcm(run313):
@@ -182,8 +188,22 @@ def test_313_outages_kns_beats_dead_reckoning(run313):
     outs = run313.summary["gnss_outages"]
     kns = np.array([o["kns_drift_h_m"] for o in outs])
     dr = np.array([o["dr_drift_h_m"] for o in outs])
-    assert (kns < dr).all(), (kns, dr)                        # measured 73/85, 36/53, 56/87, 60/72
-    assert kns.sum() < 0.85 * dr.sum()
+    assert (kns < 0.7 * dr).all(), (kns, dr)                  # measured 6/85, 13/44, 38/80, 23/70
+    assert kns.sum() < 0.45 * dr.sum()
+    assert (kns < 60.0).all()
+
+
+def test_313_outage_without_the_drag_model_drifts_far_more(log313, run313):
+    """The same log, the same outage, the vehicle declared not a multirotor: the inertial
+    solution alone, with everything the filter learnt, drifts about ten times as far."""
+    opts = ReplayOptions(outages=(Outage(110.0, 30.0),), window_s=(0.0, 145.0),
+                         vehicle="other")
+    plain = replay_log(log313, load_fusion_config("consumer-mems"), opts)
+    assert not plain.summary["config"]["rotor_drag"]
+    assert plain.fusion_counters["drag"] == 0
+    no_drag = plain.summary["gnss_outages"][0]["kns_drift_h_m"]
+    with_drag = run313.summary["gnss_outages"][0]["kns_drift_h_m"]
+    assert with_drag < 0.3 * no_drag, (with_drag, no_drag)    # measured 6.5 against 73
 
 
 def test_replay_is_deterministic(log344):

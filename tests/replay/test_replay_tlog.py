@@ -44,6 +44,11 @@ def synthetic_tlog(tmp_path_factory):
     enc = MavlinkEncoder(1, 1)
     out = bytearray()
     n_garbage = 0
+    # a ground station's heartbeat first (not the vehicle's), then the quadrotor's
+    out += _record(0.0, enc.pack(enc.mav.heartbeat_encode(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)))
+    out += _record(0.0, enc.pack(enc.mav.heartbeat_encode(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0)))
     for k in range(50 * 40):                               # 40 s at 50 Hz, at rest
         t = 0.02 * k
         s = ImuSample(t_device_s=t, t_rx_s=t, source="sim",
@@ -111,6 +116,7 @@ def test_synthetic_tlog_reader(synthetic_tlog):
     yaw_deg = np.degrees(log.reference["autopilot_attitude"]["yaw_rad"][0])
     assert yaw_deg == pytest.approx(YAW_DEG, abs=1e-4)
     assert log.time_s(log.samples[0]) == pytest.approx(UNIX_T0_S, abs=1e-5)
+    assert log.meta["vehicle"] == "multirotor"                    # the autopilot's heartbeat
 
 
 def test_synthetic_tlog_replay(synthetic_tlog):
@@ -139,6 +145,7 @@ def test_real_tlog_counts_corruption_and_replays():
         "gps": "tlog/GPS_RAW_INT", "autopilot_attitude": "ATTITUDE",
         "autopilot_velocity": "GLOBAL_POSITION_INT", "autopilot_position": "GLOBAL_POSITION_INT"}
     assert log.meta["params"]["AHRS_TRIM_Y"] == pytest.approx(0.0336, abs=1e-4)
+    assert log.meta["vehicle"] == "multirotor"
     # the first 400 s: GPS fix from ~75 s, the autopilot reboots at ~250 s
     r = replay_log(log, load_fusion_config("consumer-mems"), ReplayOptions(window_s=(0.0, 400.0)))
     s = r.summary

@@ -55,11 +55,14 @@ def _msg(kind: str, payload: bytes) -> bytes:
     return struct.pack("<HB", len(payload), ord(kind)) + payload
 
 
-def write_ulog(path, rows: dict[str, list[tuple]]) -> None:
-    """A minimal ULog (format version 1): header, flag bits, formats, subscriptions, data
-    messages in time order."""
+def write_ulog(path, rows: dict[str, list[tuple]], int_params: dict[str, int] = {}) -> None:
+    """A minimal ULog (format version 1): header, flag bits, int32 parameters, formats,
+    subscriptions, data messages in time order."""
     out = bytearray(b"ULog\x01\x12\x35" + bytes([1]) + struct.pack("<Q", 0))
     out += _msg("B", bytes(16) + struct.pack("<3Q", 0, 0, 0))
+    for name, value in int_params.items():
+        key = f"int32_t {name}".encode()
+        out += _msg("P", bytes([len(key)]) + key + struct.pack("<i", value))
     for name, fields in TOPICS.items():
         out += _msg("F", f"{name}:{';'.join(fields)};".encode())
     ids = {name: k for k, name in enumerate(TOPICS)}
@@ -102,7 +105,7 @@ def ulog_path(tmp_path_factory):
     path = tmp_path_factory.mktemp("ulog") / "synthetic.ulg"
     write_ulog(path, {"sensor_combined": imu, "vehicle_gps_position": gps,
                       "vehicle_attitude": att, "vehicle_global_position": glob,
-                      "vehicle_local_position": loc})
+                      "vehicle_local_position": loc}, {"MAV_TYPE": 13})    # hexarotor
     return path
 
 
@@ -126,6 +129,7 @@ def test_ulog_reader_maps_px4_topics(ulog_path):
     assert np.degrees(att["roll_rad"][0]) == pytest.approx(ROLL_DEG, abs=1e-4)
     assert set(log.reference) == {"gps", "autopilot_attitude", "autopilot_position",
                                   "autopilot_velocity"}
+    assert log.meta["params"]["MAV_TYPE"] == 13 and log.meta["vehicle"] == "multirotor"
 
 
 def test_ulog_replay_aligns_and_sits_on_gps(ulog_path):
