@@ -142,7 +142,7 @@ class FusionCore:
         self.reset_counter = 0
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
-                         "rvs_invalid": 0, "rvs_before_align": 0}
+                         "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
@@ -234,8 +234,9 @@ class FusionCore:
             return
         self.filter.propagate(dth[None], dv[None], dt)
         self.filter.t_s = t_s
-        if self.drag is not None:
-            self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")
+        if self.drag is not None and self.drag.push(self.filter, dv, dt,
+                                                    height_aided=self.modes.mode == "gnss"):
+            self.counters["drag"] += 1
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment

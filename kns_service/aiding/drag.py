@@ -87,26 +87,24 @@ class DragControl:
         self.cfg = cfg
         self.h0_m = h0_m              # height at alignment: the ground
         self.airborne = False
-        self.fused = 0
-        self.rejected = 0
+        self.updates = 0              # tried; the filter counts the gate's rejections
         self._dv = np.zeros(3)
         self._t = 0.0
 
-    def push(self, filt, dv_b_mps, dt_s: float, height_aided: bool) -> None:
+    def push(self, filt, dv_b_mps, dt_s: float, height_aided: bool) -> bool:
         """One IMU interval ending at ``filt.t_s`` (raw increments); an update each full
-        window while airborne."""
+        window while airborne. Whether an update was fused."""
         if height_aided:
             self.airborne = filt.ins.state.h_m[0] - self.h0_m >= self.cfg.min_height_m
         self._dv += dv_b_mps
         self._t += dt_s
         if self._t < self.cfg.window_s - 1e-9:
-            return
+            return False
         t_mid, T, dv = filt.t_s - 0.5 * self._t, self._t, self._dv
         self._dv, self._t = np.zeros(3), 0.0
         if not self.airborne:
-            return
+            return False
         _, dv_c = filt.compensate(np.zeros((1, 3)), dv[None], T)
         z, H, R = drag_measurement(filt, filt.layout, t_mid, dv_c / T, self.cfg)
-        status = filt.apply_update("drag", z, H, R)
-        self.fused += int(status.accepted[0])
-        self.rejected += int(status.rejected_gate[0])
+        self.updates += 1
+        return bool(filt.apply_update("drag", z, H, R).accepted[0])
