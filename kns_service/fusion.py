@@ -334,7 +334,7 @@ class FusionCore:
         f = self.filter
         if f is None:
             return None
-        s, L, P = f.ins.state, f.layout, f.P[0]
+        s, L, P = f.ins.state, f.layout, f.ins_covariance_now()[0]
 
         def cov(block):
             out = np.full((3, 3), np.nan)

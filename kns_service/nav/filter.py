@@ -202,11 +202,9 @@ class NavFilter:
         put("gnss_vb", [m.gnss_vel_sys_sigma_mps] * 3)
         return np.diag(d)
 
-    def propagate_covariance(self) -> None:
-        """Propagate x and P over the time accumulated since the last propagation."""
-        T = self._acc_t
-        if T <= 0.0:
-            return
+    def _ins_transition(self, T: float):
+        """(Phi of the INS blocks (B, m, m), noise PSD (n,) or (B, n)) over the T seconds
+        accumulated since the last propagation."""
         s = self.ins.state
         f_b = self._acc_dv / T
         w_b = self._acc_dth / T
@@ -214,17 +212,41 @@ class NavFilter:
         F = continuous_F(self.layout, self.cfg.model, C_nb, f_b, w_b,
                          s.lat_rad, s.h_m, s.v_n_mps)
         Phi, _ = discretize(F, self.q_psd[: self.layout.n_ins], T)
-        key = round(T, 4)       # IMU steps jitter by microseconds: 0.1 ms classes suffice
-        if key not in self._static_phi:
-            self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
         q = self.q_psd
         if "psi" in self.layout:
             q = np.broadcast_to(q, (self.B, self.layout.n)).copy()
             q[:, self.layout["psi"]] += rate_attitude_psd(self.layout, self.cfg.model, C_nb, w_b)
+        return Phi, q
+
+    def propagate_covariance(self) -> None:
+        """Propagate x and P over the time accumulated since the last propagation."""
+        T = self._acc_t
+        if T <= 0.0:
+            return
+        Phi, q = self._ins_transition(T)
+        key = round(T, 4)       # IMU steps jitter by microseconds: 0.1 ms classes suffice
+        if key not in self._static_phi:
+            self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
         self.x, self.P = predict_blocks(self.x, self.P, Phi, self._static_phi[key], q, T)
         self._acc_t = 0.0
         self._acc_dth[:] = 0.0
         self._acc_dv[:] = 0.0
+
+    def ins_covariance_now(self):
+        """Covariance of the INS blocks (B, n_ins, n_ins) at ``t_s``: P propagated over the
+        time since the last propagation (up to 1 / cov_rate_hz) without committing it, so
+        that a reported covariance includes the noise of that time. The transition is
+        block-diagonal, so the INS blocks need no other state."""
+        m, T = self.layout.n_ins, self._acc_t
+        P_ii = self.P[:, :m, :m]
+        if T <= 0.0:
+            return P_ii.copy()
+        Phi, q = self._ins_transition(T)
+        q_ins = np.broadcast_to(q, (self.B, self.layout.n))[:, :m]
+        idx = np.arange(m)
+        P = Phi @ P_ii @ np.swapaxes(Phi, -1, -2)
+        P[:, idx, idx] += q_ins * T
+        return P
 
     # --- INS ----------------------------------------------------------------------
     def compensate(self, dtheta_b_rad, dv_b_mps, dt_s):

@@ -122,3 +122,26 @@ def test_gnss_H_matches_finite_differences(paper_gnss_trajectory):
                 assert np.allclose((zv - zv0)[0] / eps, Hv[0, :, j], rtol=0.05, atol=0.05)
             else:
                 assert np.allclose((zv - zv0)[0] / eps, Hv[0, :, j], atol=2e-3), (block, i)
+
+
+def test_reported_covariance_includes_the_time_since_the_last_propagation(
+        paper_gnss_trajectory):
+    """Between propagations (every 1 / cov_rate_hz) the covariance a solution reports is
+    P carried to the present: what committing the propagation there would give, with
+    P itself untouched until then."""
+    tr = paper_gnss_trajectory
+    t, dth, dv = tr.imu_increments(100.0, t_end_s=531.0)
+    k0 = 53000
+    st = tr.state_at(t[k0:k0 + 1])
+    nav = NavState.broadcast(NavState(st.lat_rad[0], st.lon_rad[0], st.h_m[0],
+                                      st.v_n_mps[0], st.q_nb[0]), 1)
+    f = NavFilter(FilterConfig(cov_rate_hz=10.0), nav, 0.01, t0_s=t[k0])
+    for k in range(k0, k0 + 14):                       # one propagation, then 4 steps
+        f.propagate(dth[k], dv[k], 0.01)
+    m = f.layout.n_ins
+    before = f.P[:, :m, :m].copy()
+    now = f.ins_covariance_now()
+    assert np.array_equal(f.P[:, :m, :m], before)       # nothing committed
+    assert (np.diagonal(now, axis1=-2, axis2=-1) > np.diagonal(before, axis1=-2, axis2=-1)).all()
+    f.propagate_covariance()
+    assert np.allclose(now, f.P[:, :m, :m], rtol=1e-12, atol=1e-18)
