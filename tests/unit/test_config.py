@@ -69,6 +69,10 @@ def test_minimal_config_defaults():
     ("[timing]\nreorder_window_s = -0.1", "timing.reorder_window_s", "in [0.0, 0.5] s"),
     ("[fusion.filter]\ncov_rate_hz = 0.5", "fusion.filter.cov_rate_hz", "in [1.0, 200.0] Hz"),
     ("[fusion.alignment]\nheading_source = 'magnet'", "fusion.alignment.heading_source", "one of"),
+    ("[fusion.filter.drag]\nmu_per_s = [0.2]", "fusion.filter.drag.mu_per_s",
+     "a list of 2 values, got 1"),
+    ("[fusion.filter.drag]\nmu_per_s = [0.2, -1.0]", "fusion.filter.drag.mu_per_s[1]",
+     "in [0.0, 5.0] 1/s"),
     ("[recorder]\nmax_files = 0", "recorder.max_files", "an integer in [1, 100000]"),
     ("[logging]\nlevel = 'LOUD'", "logging.level", "one of 'DEBUG'"),
 ])
