@@ -278,6 +278,7 @@ class FusionCore:
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
+            self.modes.inertial_aid = "rotor-drag aided while airborne"
         self.modes.aligned(t_s, how)
 
     def _push_gnss(self, fix: GnssFix, t_s: float) -> None:

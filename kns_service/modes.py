@@ -43,6 +43,7 @@ class ModeController:
         self.transitions: list[Transition] = []
         self.last_gnss_s: float | None = None
         self.last_rvs_s: float | None = None
+        self.inertial_aid = ""       # what still aids the inertial mode (named in the reason)
 
     def _set(self, t_s: float, new: str, reason: str) -> None:
         if new != self.mode:
@@ -74,7 +75,11 @@ class ModeController:
             if self._rvs_fresh(t_s):
                 self._set(t_s, "rvs", f"GNSS absent or invalid > {self.cfg.gnss_timeout_s:g} s")
             else:
-                self._set(t_s, "inertial",
-                          f"GNSS absent or invalid > {self.cfg.gnss_timeout_s:g} s, no RVS")
+                self._set(t_s, "inertial", f"GNSS absent or invalid > "
+                          f"{self.cfg.gnss_timeout_s:g} s, no RVS{self._aid()}")
         elif self.mode == "rvs" and not self._rvs_fresh(t_s):
-            self._set(t_s, "inertial", f"RVS absent or invalid > {self.cfg.rvs_timeout_s:g} s")
+            self._set(t_s, "inertial",
+                      f"RVS absent or invalid > {self.cfg.rvs_timeout_s:g} s{self._aid()}")
+
+    def _aid(self) -> str:
+        return f"; {self.inertial_aid}" if self.inertial_aid else ""

@@ -19,7 +19,7 @@ from kns_service.nav.attitude import cross, dcm_to_euler, matvec
 
 from .trajectory import SmoothChannel, Trajectory
 
-_ITERATIONS = 12          # |D| / |f| < 0.1: 12 steps leave < 1e-12 of the drag's effect
+_ITERATIONS = 12          # |D| / |f| ~ 0.15: 12 steps leave ~1e-10 of the drag's effect
 _RATE_STEP_S = 1e-3       # central-difference step of the Euler rates
 
 

@@ -172,6 +172,8 @@ def test_344_outages_kns_beats_dead_reckoning(run344):
     s = run344.summary
     assert s["config"]["vehicle"] == "multirotor" and s["config"]["rotor_drag"]
     assert s["fusion_counters"]["drag"] > 300                 # 5 a second while airborne
+    lost = [t for t in s["mode_transitions"] if t["from"] == "gnss"]
+    assert lost and all(t["reason"].endswith("rotor-drag aided while airborne") for t in lost)
 
 
 def test_313_with_gnss_tracks_gps_and_the_dcm(run313):

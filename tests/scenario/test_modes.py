@@ -30,6 +30,17 @@ def test_mode_controller_transitions_with_reasons():
     assert "RVS absent" in m.transitions[3].reason
 
 
+def test_inertial_reason_names_what_still_aids_it():
+    m = ModeController(ModeConfig(gnss_timeout_s=1.0))
+    m.inertial_aid = "rotor-drag aided while airborne"
+    m.aligned(0.0, "levelled")
+    m.gnss_fused(1.0)
+    m.tick(2.5)
+    assert m.transitions[-1].new == "inertial"
+    assert m.transitions[-1].reason == ("GNSS absent or invalid > 1 s, no RVS; "
+                                        "rotor-drag aided while airborne")
+
+
 @pytest.mark.slow
 def test_fusion_core_modes_on_a_simulated_flight():
     scn = load_scenario("paper-rvs")
