@@ -208,7 +208,7 @@ class Recorder:
             self.write_errors += 1
             if self.write_errors == 1:
                 log.error("recorder: write failed (%s); recording stops", exc)
-            self._file = None
+            self._release_file()
             return
         self._bytes += _HEADER.size + len(payload) + _CRC.size
         self.records += 1
@@ -249,8 +249,16 @@ class Recorder:
                 os.fsync(self._file.fileno())
             except OSError as exc:
                 log.error("recorder: closing %s failed: %s", self.path, exc)
-            self._file.close()
-            self._file = None
+            self._release_file()
+
+    def _release_file(self) -> None:
+        """Close the file descriptor whatever the buffer's fate: after a write error the
+        buffered tail cannot be written (it is lost, and counted in write_errors)."""
+        f, self._file = self._file, None
+        try:
+            f.close()
+        except OSError:
+            pass
 
     def close(self) -> None:
         """Flush, fsync and close the file."""

@@ -92,3 +92,38 @@ def test_not_a_recording(tmp_path):
     p.write_bytes(b"nope" + MAGIC)
     with pytest.raises(ValueError, match="bad magic"):
         list(read_file(p))
+
+
+_FULL_DISK = r"""
+import os, resource, signal, sys
+from pathlib import Path
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)          # EFBIG instead of the signal
+from kns_service.config import RecorderConfig
+from kns_service.recorder import Recorder
+r = Recorder(RecorderConfig(enabled=True, path=sys.argv[1], max_file_mb=64.0), ["fc"],
+             wall_clock=lambda: 1.7e9)
+r.open()
+fds = len(os.listdir("/proc/self/fd"))
+resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
+for k in range(20_000):                                  # 2.4 MB: far over the limit
+    r.input("fc", k * 0.01, bytes(100))
+    if r.write_errors:
+        break
+r.input("fc", 999.0, bytes(100))                         # after the error: ignored
+r.close()
+print(r.write_errors, fds - len(os.listdir("/proc/self/fd")), r.records)
+"""
+
+
+def test_write_error_stops_recording_and_releases_the_file(tmp_path):
+    """A file that cannot grow (the disk full; here RLIMIT_FSIZE in a child process):
+    the recorder counts the error, stops, and closes its file descriptor itself (not
+    left to the garbage collector, which warns of an unclosed file)."""
+    import subprocess
+    import sys
+    run = subprocess.run([sys.executable, "-W", "always::ResourceWarning", "-c", _FULL_DISK,
+                          str(tmp_path)], check=True, capture_output=True, text=True, timeout=60)
+    assert "ResourceWarning" not in run.stderr, run.stderr
+    errors, fds_released, records = map(int, run.stdout.split())
+    assert errors == 1 and fds_released == 1
+    assert 0 < records < 20_000
