@@ -145,6 +145,12 @@ class UdpTransport(Transport):
         """The bound (host, port), e.g. to learn an ephemeral port."""
         return self._transport.get_extra_info("sockname")
 
+    @property
+    def socket(self):
+        """The open datagram socket (for socket options and kernel receive stamps), or
+        None before open."""
+        return None if self._transport is None else self._transport.get_extra_info("socket")
+
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         where = {"local_addr": self._address} if self._listen else {"remote_addr": self._address}

@@ -514,7 +514,7 @@ class App:
                 except OSError as exc:
                     raise StartupError(f"input {name}: cannot open {tr.url}: {exc}") from exc
                 if isinstance(tr, UdpTransport):
-                    sock = _udp_socket(tr)
+                    sock = tr.socket
                     if sock is not None:
                         _enlarge_rcvbuf(sock)
                         if name in self._rx_clocks:
@@ -746,11 +746,6 @@ class App:
                 self.recorder.flush()
             if self.calibration is not None and cal.due(now):
                 self.save_calibration("periodic")
-
-
-def _udp_socket(tr: UdpTransport) -> socket.socket | None:
-    """The socket of an open UDP transport (drivers.transports exposes no accessor yet)."""
-    return getattr(getattr(tr, "_transport", None), "get_extra_info", lambda k: None)("socket")
 
 
 def _enlarge_rcvbuf(sock: socket.socket) -> None:

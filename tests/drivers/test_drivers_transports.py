@@ -62,8 +62,10 @@ def test_url_selects_transport():
 def test_udp_listen_and_udpout_exchange_with_injected_clock():
     async def body():
         listener = transport_for_url("udp:127.0.0.1:0", clock=lambda: 42.0)
+        assert listener.socket is None                         # before open
         await listener.open()
         port = listener.local_address[1]
+        assert listener.socket.getsockname() == ("127.0.0.1", port)
         sender = transport_for_url(f"udpout:127.0.0.1:{port}", clock=lambda: 7.0)
         await sender.open()
         enc = MavlinkEncoder(1, 1)
