@@ -24,10 +24,12 @@ class SimulatedFlight:
     seed: int = 1
     imu_rate_hz: float | None = None
     rvs: bool = True
+    traj: object = None          # a truth with state_at/increments_over (default: the plan's)
 
     def __post_init__(self):
         rng = np.random.default_rng(self.seed)
-        self.traj = self.scenario.trajectory.build()
+        if self.traj is None:
+            self.traj = self.scenario.trajectory.build()
         self.rate_hz = self.imu_rate_hz or self.scenario.timeline.imu_rate_hz
         self.imu = ImuErrorModel(self.scenario.imu, 1, rng)
         self.gnss = GnssErrorModel(self.scenario.gnss, 1, rng)
