@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from kns_service.aiding.drag import DragConfig, DragControl, drag_measurement
+from kns_service.nav import calibration
+from kns_service.nav.attitude import quat_to_dcm
 from kns_service.nav.filter import FilterConfig, NavFilter
 from kns_service.nav.strapdown import NavState
 
@@ -48,7 +50,7 @@ def test_drag_H_matches_finite_differences(paper_gnss_trajectory, block, eps):
     z0, H, R = _z(f0)
     assert np.allclose(R[0], np.eye(2) * DragConfig().sigma_mps2 ** 2)
     n = L[block].stop - L[block].start
-    for i in range(n if block != "ba" and block != "sa" else 2):
+    for i in range(2 if block in ("ba", "sa") else n):      # drag sees only x, y of ba, sa
         z = []
         for sign in (1.0, -1.0):
             f = _filter(paper_gnss_trajectory)
@@ -66,7 +68,6 @@ def test_drag_H_matches_finite_differences(paper_gnss_trajectory, block, eps):
 def test_drag_prediction_is_the_model(paper_gnss_trajectory):
     """f^ = -mu (C_bn (v - w))_xy + c: zero innovation for the specific force it predicts."""
     f = _filter(paper_gnss_trajectory)
-    from kns_service.nav.attitude import quat_to_dcm
     v_n, _, _, q = f.history_at(np.array([f.t_s]), with_attitude=True)
     v_rel_b = quat_to_dcm(q)[0].T @ (v_n[0] - np.array([3.0, -2.0, 0.0]))
     f_b = np.array([[-0.25 * v_rel_b[0] + 0.05, -0.18 * v_rel_b[1] - 0.1, -9.8]])
@@ -96,7 +97,6 @@ def test_drag_control_fuses_airborne_only_and_keeps_the_decision_unaided(
 
 
 def test_drag_calibration_carries_over_a_restart_but_not_the_wind(paper_gnss_trajectory):
-    from kns_service.nav import calibration
     f = _filter(paper_gnss_trajectory)
     stored = calibration.extract(f)
     assert stored["drag_mu"]["value"] == pytest.approx([0.25, 0.18])

@@ -3,6 +3,8 @@ bytes, a cut-off tail, rotation with pruning, and session files in order."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -119,8 +121,6 @@ def test_write_error_stops_recording_and_releases_the_file(tmp_path):
     """A file that cannot grow (the disk full; here RLIMIT_FSIZE in a child process):
     the recorder counts the error, stops, and closes its file descriptor itself (not
     left to the garbage collector, which warns of an unclosed file)."""
-    import subprocess
-    import sys
     run = subprocess.run([sys.executable, "-W", "always::ResourceWarning", "-c", _FULL_DISK,
                           str(tmp_path)], check=True, capture_output=True, text=True, timeout=60)
     assert "ResourceWarning" not in run.stderr, run.stderr
