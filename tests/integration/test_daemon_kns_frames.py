@@ -2,10 +2,10 @@
 
 GIVEN `kns run` with a KNS IMU, a KNS RVS and a u-blox GNSS on three UDP ports (three clock
 domains: IMU device time = t + 1000 s, RVS = t + 5 s running 100 ppm fast, GNSS time of
-week = 302400 s + t) and a MAVLink FC link for the outputs, and an 80 s flight sent 8x
+week = 302400 s + t) and a MAVLink FC link for the outputs, and an 80 s flight sent 5x
 accelerated, the FC side answering TIMESYNC,
 WHEN it has been played,
-THEN every clock's rate is estimated (1/8, the same for all relative to the IMU's), the RVS and GNSS samples reach the fusion
+THEN every clock's rate is estimated (1/5, the same for all relative to the IMU's), the RVS and GNSS samples reach the fusion
 core on the IMU's timeline (none late), the GNSS mode is reached and the position is
 within bounds of truth at the ODOMETRY time stamps (the IMU's device time).
 """
@@ -24,7 +24,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from test_daemon_support import (DaemonProcess, decode, free_udp_port, last_odometry_time_s,
                                  receive_until, short_flight, truth_ned)
 
-SPEEDUP = 8.0                      # the fusion core needs ~0.35 s of CPU per second at 10x
+SPEEDUP = 5.0                      # the fusion core needs ~0.35 s of CPU per second at 10x;
+                                   # x5 leaves room for a loaded CI machine (it once lost GNSS at x8)
 DURATION_S = 80.0
 IMU_OFFSET_S, RVS_OFFSET_S, GNSS_TOW0_S = 1000.0, 5.0, 302400.0
 RVS_DRIFT = 1e-4
