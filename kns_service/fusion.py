@@ -88,9 +88,9 @@ class NavSolution:
     """The navigation solution at ``t_s`` (fusion timeline). Covariances in NED (m^2,
     (m/s)^2) and of psi_n (rad^2); NaN where the state does not estimate them.
     ``test_ratios``: the latest innovation test ratios (NIS / gate threshold; > 1 means
-    rejected) of (velocity: GNSS or Doppler, horizontal position: GNSS, vertical position:
-    GNSS (the same 3-D update), height above ground: radar), each NaN when that update has
-    not run in the last ``TEST_RATIO_MAX_AGE_S``."""
+    rejected) of (velocity: GNSS or Doppler, else the rotor-drag model; horizontal
+    position: GNSS; vertical position: GNSS (the same 3-D update); height above ground:
+    radar), each NaN when that update has not run in the last ``TEST_RATIO_MAX_AGE_S``."""
 
     t_s: float
     mode: str
@@ -369,5 +369,7 @@ class FusionCore:
             fresh = [ratios[n] for n in names
                      if n in ratios and f.t_s - ratios[n][1] <= TEST_RATIO_MAX_AGE_S]
             return float(max(fresh, key=lambda r: r[1])[0][0]) if fresh else float("nan")
-        pos = latest("gnss_pos")
-        return (latest("gnss_vel", "doppler"), pos, pos, latest("radar_alt"))
+        pos, vel = latest("gnss_pos"), latest("gnss_vel", "doppler")
+        if np.isnan(vel):
+            vel = latest("drag")                   # the rotor-drag model, when nothing else
+        return (vel, pos, pos, latest("radar_alt"))

@@ -122,6 +122,9 @@ def test_drag_bounds_the_outage_drift(runs):
     assert with_drag.mean() < 0.4 * without.mean(), (with_drag, without)   # measured 0.21
     assert all(r[3].counters["drag"] > 400 for r in runs[True])             # 5 Hz airborne
     assert all(r[3].counters["drag"] == 0 for r in runs[False])
+    # ESTIMATOR_STATUS's velocity ratio comes from the drag updates once GNSS is gone
+    assert all(0.0 <= r[3].solution().test_ratios[0] < 1.0 for r in runs[True])
+    assert all(np.isnan(r[3].solution().test_ratios[0]) for r in runs[False])
 
 
 def test_drag_filter_is_consistent(runs):
