@@ -234,8 +234,9 @@ class FusionCore:
             return
         self.filter.propagate(dth[None], dv[None], dt)
         self.filter.t_s = t_s
-        if self.drag is not None and self.drag.push(self.filter, dv, dt,
-                                                    height_aided=self.modes.mode == "gnss"):
+        # the drag model maps body to NED velocity: not before the heading is known
+        if (self.drag is not None and not self.gnss.heading_pending[0]
+                and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
             self.counters["drag"] += 1
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:

@@ -10,8 +10,9 @@ from .gnss import GnssEpoch, position_measurement, velocity_measurement
 
 HEADING_ALIGN_MIN_SPEED_MPS = 5.0
 HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
-# heading sigma after the alignment from velocity: this many velocity sigmas over the
-# speed, combined with a floor
+# heading sigma after the alignment from velocity: this many GNSS velocity sigmas and the
+# INS velocity's own cross-track sigma (the part a heading error does not explain) over
+# the speed, combined with a floor
 HEADING_ALIGN_VEL_SIGMAS = 3.0
 HEADING_ALIGN_SIGMA_FLOOR_RAD = np.radians(0.2)
 RESET_VEL_SIGMA_MPS = 0.1               # velocity sigma (white part) after a reset to a fix
@@ -51,11 +52,14 @@ class GnssControl:
         gap = ep.t_s - self.last_valid_s > self.cfg.gnss_gap_reset_s
         again = valid & self.acquired & ((self.consecutive_rejections >= self.reacquire_after)
                                          | gap)
+        # the alignment compares the two velocity directions: both must be fast enough, or
+        # the reset to the fix would leave nothing to compare at the next epoch
+        v_ins = filt.history_at(np.full(filt.B, ep.t_s) - filt.est.tau_gnss_s)[0]
+        speed_ins = np.hypot(v_ins[:, 0], v_ins[:, 1])
         late_heading = (valid & self.acquired & ~again & self.heading_pending
-                        & (speed_gnss >= HEADING_ALIGN_MIN_SPEED_MPS))
+                        & (np.minimum(speed_gnss, speed_ins) >= HEADING_ALIGN_MIN_SPEED_MPS))
         # with the heading unknown the INS velocity has no direction: fuse only at rest
-        v_ins = filt.ins.state.v_n_mps
-        speed = np.maximum(speed_gnss, np.hypot(v_ins[:, 0], v_ins[:, 1]))
+        speed = np.maximum(speed_gnss, speed_ins)
         creeping = self.heading_pending & (speed > HEADING_PENDING_MAX_FUSE_SPEED_MPS)
         fuse = valid & self.acquired & ~again & ~late_heading & ~creeping
         if fuse.any():
@@ -99,9 +103,10 @@ class GnssControl:
         s.q_nb = quat_normalize(quat_mul(rotvec_to_quat(rot), s.q_nb))
         self.heading_pending &= ~aligned
         if aligned.any() and "psi" in L:
-            speed = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
-            sig = np.hypot(HEADING_ALIGN_VEL_SIGMAS * cfg.gnss_vel_sigma_mps
-                           / np.maximum(speed, 1.0), HEADING_ALIGN_SIGMA_FLOOR_RAD)
+            speed = np.maximum(np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1]), 1.0)
+            sig_v = np.hypot(HEADING_ALIGN_VEL_SIGMAS * cfg.gnss_vel_sigma_mps,
+                             _cross_track_sigma_mps(filt, ep.v_n_mps))
+            sig = np.hypot(sig_v / speed, HEADING_ALIGN_SIGMA_FLOOR_RAD)
             filt.reset_states("psi", 2, sig, aligned)
             if "tau_gnss" in L:
                 # what the latency state learnt with a wrong heading is not to be trusted
@@ -124,3 +129,27 @@ class GnssControl:
             filt.reset_states("psi", 2, 0.0, mask & self.heading_pending)
         self.acquired |= mask
         self.consecutive_rejections[mask] = 0
+
+
+def _cross_track_sigma_mps(filt, v_n_mps):
+    """1-sigma (B,) of the INS velocity error across the track of ``v_n_mps``, given the
+    heading error: the part of the velocity uncertainty an alignment of the heading from
+    velocity cannot remove (tilt and bias effects, noise; all of it while the heading is
+    unknown and its state held at zero). Schur complement of P on (dv, psi_D)."""
+    L = filt.layout
+    if "dv" in L:
+        iv = [L["dv"].start, L["dv"].start + 1]
+    elif "dv_h" in L:
+        iv = [L["dv_h"].start, L["dv_h"].start + 1]
+    else:
+        return np.zeros(filt.B)
+    P = filt.ins_covariance_now()
+    speed = np.maximum(np.hypot(v_n_mps[:, 0], v_n_mps[:, 1]), 1e-9)
+    u = np.stack([-v_n_mps[:, 1], v_n_mps[:, 0]], axis=-1) / speed[:, None]
+    var = np.einsum("bi,bij,bj->b", u, P[:, iv][:, :, iv], u)
+    if "psi" in L:
+        k = L["psi"].start + 2
+        p_vk = np.einsum("bi,bi->b", u, P[:, iv, k])
+        p_kk = P[:, k, k]
+        var = var - np.where(p_kk > 0.0, p_vk**2 / np.where(p_kk > 0.0, p_kk, 1.0), 0.0)
+    return np.sqrt(np.maximum(var, 0.0))

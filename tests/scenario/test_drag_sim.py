@@ -56,8 +56,9 @@ def flight():
     return tr, tr.imu_increments(RATE_HZ, t_end_s=OUTAGE_S[1])
 
 
-def _fly(flight, seed: int, drag: bool):
-    """(horizontal error m, position NEES, velocity NEES, the core) at the outage's end."""
+def _fly(flight, seed: int, drag: bool, heading_source: str = "config"):
+    """(horizontal error m, position NEES, velocity NEES, the core) at the outage's end;
+    the initial heading a compass's (``config``, 2 deg) or from GNSS in motion."""
     tr, (t, dth, dv) = flight
     rng = np.random.default_rng(seed)
     dt = 1.0 / RATE_HZ
@@ -75,7 +76,7 @@ def _fly(flight, seed: int, drag: bool):
     cfg = FusionConfig(
         filter=FilterConfig(gnss_vel_latency_s=GNSS.vel_latency_s, model=model, drag=drag_cfg),
         imu_rate_hz=RATE_HZ,
-        alignment=AlignmentConfig(static_s=8.0, heading_source="config",
+        alignment=AlignmentConfig(static_s=8.0, heading_source=heading_source,
                                   heading_deg=heading_deg + rng.normal(0.0, 2.0),
                                   heading_sigma_deg=2.0, max_rate_dps=5.0,
                                   max_accel_dev_mps2=1.0))
@@ -144,3 +145,20 @@ def test_wind_and_drag_coefficients_are_learnt(runs):
             err = f.est.extra[block][0] - np.array(truth)
             assert (np.abs(err) < 4.0 * sigma).all(), (block, err, sigma)
         assert np.abs(f.est.extra["wind"][0] - WIND_NE).max() < 1.0
+
+
+def test_heading_from_gnss_in_motion(flight):
+    """No compass: the heading comes from GNSS velocity against the INS velocity once the
+    copter moves (alignment.heading_source = gnss). Both velocities must be over the
+    threshold at that epoch. Before that was required, a fix over it with the INS still
+    under it reset the INS velocity to GNSS, and the next epoch "aligned" it against
+    itself: 22 deg off with a 0.6 deg sigma on one of these seeds. The sigma now also
+    carries the INS velocity's own cross-track uncertainty."""
+    tr, _ = flight
+    for seed in range(6):
+        *_, core = _fly(flight, seed, True, heading_source="gnss")
+        sol = core.solution()
+        yaw_true = tr.state_at(np.array([sol.t_s])).euler_rad[0, 2]
+        err_deg = np.degrees(np.angle(np.exp(1j * (sol.euler_rad[2] - yaw_true))))
+        assert abs(err_deg) < 6.0, (seed, err_deg)               # measured 4.1 at most
+        assert core.counters["drag"] > 300                        # after the alignment
