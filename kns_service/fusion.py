@@ -275,6 +275,10 @@ class FusionCore:
         if self.prior:
             self.warm_started = calibration.apply(self.filter, self.prior)
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"
+            if "ba" in self.warm_started:        # level on the compensated accelerometers
+                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])
+                self.filter.ins.state.q_nb = euler_to_quat(np.array([[roll, pitch, yaw]]))
+        self.filter.couple_tilt_to_accel_bias()
         self.gnss = GnssControl(fcfg, 1, heading_unknown=a.heading_source == "gnss")
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "wind" in self.filter.layout:

@@ -5,7 +5,9 @@ taken from its history at the fix's time of validity t.
 Velocity: z = v_INS(t - tau) - v_GNSS(t) with tau the current latency estimate taken from
 the INS history; the residual latency d_tau, the velocity error dv(t - tau) ~= dv(t) - tau
 [f_n x] psi and the GNSS systematic error give
-    z = dv - tau [f_n x] psi + a_n(t - tau) d_tau - vb - white.
+    z = dv - tau [f_n x] psi + a_n(t - tau) d_tau - vb - white,
+its R the white part plus the INS velocity noise of the last tau (the state at t holds it,
+the measurement of t - tau does not; it dominates for a vibrating MEMS IMU).
 """
 from __future__ import annotations
 
@@ -82,5 +84,5 @@ def velocity_measurement(nav, layout, epoch: GnssEpoch, sigma_mps: float, vertic
     use_reported = "gnss_vb" not in layout and epoch.sigma_vel_mps is not None
     sig = epoch.sigma_vel_mps if use_reported else np.full(B, sigma_mps)
     R = np.zeros((B, m, m))
-    R[:, np.arange(m), np.arange(m)] = (sig**2)[:, None]
+    R[:, np.arange(m), np.arange(m)] = (sig**2)[:, None] + nav.velocity_noise_over(tau)[:, axes]
     return z, H, R

@@ -84,4 +84,7 @@ def doppler_measurement(nav, layout, t_s: float, vx_a_mps, vz_a_mps, cfg: Dopple
     sig = cfg.sigma_mps(speed)
     R = np.zeros((B, 2, 2))
     R[:, 0, 0] = R[:, 1, 1] = sig**2
+    # the INS velocity noise of the last tau, in antenna axes (as for GNSS velocity)
+    q = nav.velocity_noise_over(tau)
+    R += np.einsum("bij,bj,bkj->bik", M[:, :2, :], q, M[:, :2, :])
     return z, H, R, speed >= cfg.min_speed_mps

@@ -25,6 +25,10 @@ from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
 
 HISTORY_ATTITUDE_CORRECTION_RAD = 1e-3
+# the kinematic acceleration of the history is the velocity change over this baseline,
+# centred: a one-sample difference carries the accelerometer's noise (for a vibrating
+# MEMS IMU ~1 m/s^2 at 50 Hz), which the latency state would take for acceleration
+ACCEL_BASELINE_S = 0.2
 PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
 FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
 PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
@@ -232,6 +236,15 @@ class NavFilter:
         self._acc_dth[:] = 0.0
         self._acc_dv[:] = 0.0
 
+    def velocity_noise_over(self, tau_s):
+        """Variance (B, 3) of the INS velocity noise accumulated over ``tau_s`` (B,) s: a
+        measurement of the velocity ``tau_s`` ago misses it, as the state at t already
+        holds it (added to that measurement's R; zero in the paper's reduced model, which
+        keeps the paper's equations)."""
+        if "dv" not in self.layout:
+            return np.zeros((self.B, 3))
+        return np.asarray(tau_s, float)[:, None] * self.q_psd[self.layout["dv"]][None, :]
+
     def ins_covariance_now(self):
         """Covariance of the INS blocks (B, n_ins, n_ins) at ``t_s``: P propagated over the
         time since the last propagation (up to 1 / cov_rate_hz) without committing it, so
@@ -304,17 +317,20 @@ class NavFilter:
             return (s.v_n_mps, zero, zero, np.stack([s.lat_rad, s.lon_rad, s.h_m], axis=-1),
                     s.q_nb)
         ht = self._hist_t[ring]
+        b = np.arange(self.B)
+
+        def lerp(h, tq):
+            tq = np.clip(tq, ht[0], ht[-1])
+            j = np.clip(np.searchsorted(ht, tq) - 1, 0, len(ht) - 2)
+            w = ((tq - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
+            return h[ring[j], b] * (1 - w) + h[ring[j + 1], b] * w
+
         t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
-        j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
-        w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
-        i0, i1, b = ring[j], ring[j + 1], np.arange(self.B)
-
-        def lerp(h):
-            return h[i0, b] * (1 - w) + h[i1, b] * w
-
-        a = (self._hist_v[i1, b] - self._hist_v[i0, b]) / (ht[j + 1] - ht[j])[:, None]
-        return (lerp(self._hist_v), a, lerp(self._hist_f), lerp(self._hist_p),
-                quat_normalize(lerp(self._hist_q)))
+        t_lo = np.clip(t - 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
+        t_hi = np.clip(t + 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
+        a = (lerp(self._hist_v, t_hi) - lerp(self._hist_v, t_lo)) / (t_hi - t_lo)[:, None]
+        return (lerp(self._hist_v, t), a, lerp(self._hist_f, t), lerp(self._hist_p, t),
+                quat_normalize(lerp(self._hist_q, t)))
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True,
@@ -399,6 +415,26 @@ class NavFilter:
         sl = self.layout[block]
         idx = np.arange(sl.start, sl.stop)
         self.P[:, idx, idx] += np.broadcast_to(np.asarray(sigma, float) ** 2, idx.shape)
+
+    def couple_tilt_to_accel_bias(self) -> None:
+        """After levelling at rest: the tilt error is the accelerometer bias's image,
+        [f_n x] psi + C_nb ba = 0 horizontally with f_n = (0, 0, -g), so psi_N = (C_nb ba)_E
+        / g and psi_E = -(C_nb ba)_N / g. Adds that part (L P_ba L^T, and the cross terms
+        L P_ba) to the tilt prior, which keeps the levelling's other errors."""
+        L = self.layout
+        if "psi" not in L or "ba" not in L:
+            return
+        s = self.ins.state
+        g = earth.gravity_mps2(s.lat_rad, s.h_m)
+        swap = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+        Lm = (swap @ quat_to_dcm(s.q_nb)) / g[:, None, None]             # (B, 2, 3)
+        ip = np.arange(L["psi"].start, L["psi"].start + 2)
+        ib = np.arange(L["ba"].start, L["ba"].stop)
+        P_ba = self.P[:, ib][:, :, ib]
+        cross = Lm @ P_ba                                                  # (B, 2, 3)
+        self.P[:, ip[:, None], ip[None, :]] += cross @ np.swapaxes(Lm, -1, -2)
+        self.P[:, ip[:, None], ib[None, :]] += cross
+        self.P[:, ib[:, None], ip[None, :]] += np.swapaxes(cross, -1, -2)
 
     def reset_states(self, block: str, index: int, sigma, mask) -> None:
         """Set one state's variance to sigma^2 (per realization) and clear its
