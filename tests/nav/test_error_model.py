@@ -145,3 +145,27 @@ def test_reported_covariance_includes_the_time_since_the_last_propagation(
     assert (np.diagonal(now, axis1=-2, axis2=-1) > np.diagonal(before, axis1=-2, axis2=-1)).all()
     f.propagate_covariance()
     assert np.allclose(now, f.P[:, :m, :m], rtol=1e-12, atol=1e-18)
+
+
+def test_levelling_couples_tilt_to_the_accelerometer_bias():
+    """Levelling on a biased accelerometer tilts the INS by the bias's image: the tilt
+    error psi_N, psi_E of level(f_b + ba) against level(f_b), by finite differences, is
+    what couple_tilt_to_accel_bias puts into P (P[psi_h, ba] = L P_ba)."""
+    from kns_service.nav.alignment import level
+    from kns_service.nav.attitude import euler_to_dcm, euler_to_quat
+    lat, h, yaw = np.radians(55.0), 200.0, np.radians(40.0)
+    C_true = euler_to_dcm(np.array([[np.radians(5.0), np.radians(-3.0), yaw]]))[0]
+    f_b = -C_true.T @ earth.gravity_n(np.array([lat]), np.array([h]))[0]
+    nav = NavState(np.array([lat]), np.array([0.3]), np.array([h]), np.zeros((1, 3)),
+                   euler_to_quat(np.array([[*level(f_b), yaw]])))
+    f = NavFilter(FilterConfig(), nav, 0.01)
+    L_ = f.layout
+    sigma_ba = np.sqrt(f.P[0, L_["ba"].start, L_["ba"].start])
+    f.couple_tilt_to_accel_bias()
+    cross = f.P[0, L_["psi"].start:L_["psi"].start + 2, L_["ba"]] / sigma_ba**2
+    for axis in range(3):
+        d = np.zeros(3)
+        d[axis] = 0.05                                              # m/s^2
+        C_est = euler_to_dcm(np.array([[*level(f_b + d), yaw]]))[0]
+        psi = attitude_error_psi(C_est[None], C_true[None])[0]
+        assert np.allclose(psi[:2], cross[:, axis] * 0.05, atol=2e-5), (axis, psi, cross)
