@@ -165,7 +165,7 @@ def test_344_outages_kns_beats_dead_reckoning(run344):
     kns = np.array([o["kns_drift_h_m"] for o in outs])
     dr = np.array([o["dr_drift_h_m"] for o in outs])
     assert all(o["t_eval_s"] > o["start_s"] + 29.0 for o in outs)
-    assert (kns < 0.25 * dr).all(), (kns, dr)                 # measured 15/255, 10/184, 6/105
+    assert (kns < 0.25 * dr).all(), (kns, dr)                 # measured 14/256, 10/182, 6/103
     assert kns.sum() < 0.15 * dr.sum()
     assert (kns < 40.0).all()
     assert all(o["start_error_h_m"] < 1.0 for o in outs)
@@ -190,7 +190,7 @@ def test_313_outages_kns_beats_dead_reckoning(run313):
     outs = run313.summary["gnss_outages"]
     kns = np.array([o["kns_drift_h_m"] for o in outs])
     dr = np.array([o["dr_drift_h_m"] for o in outs])
-    assert (kns < 0.7 * dr).all(), (kns, dr)                  # measured 6/85, 13/44, 38/80, 23/70
+    assert (kns < 0.7 * dr).all(), (kns, dr)                  # measured 8/84, 14/28, 23/61, 21/78
     assert kns.sum() < 0.45 * dr.sum()
     assert (kns < 60.0).all()
 
@@ -205,7 +205,7 @@ def test_313_outage_without_the_drag_model_drifts_far_more(log313, run313):
     assert plain.fusion_counters["drag"] == 0
     no_drag = plain.summary["gnss_outages"][0]["kns_drift_h_m"]
     with_drag = run313.summary["gnss_outages"][0]["kns_drift_h_m"]
-    assert with_drag < 0.3 * no_drag, (with_drag, no_drag)    # measured 6.5 against 73
+    assert with_drag < 0.3 * no_drag, (with_drag, no_drag)    # measured 7.6 against 82
 
 
 def test_replay_is_deterministic(log344):

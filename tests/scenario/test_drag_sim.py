@@ -120,7 +120,7 @@ def test_truth_obeys_the_drag_law(flight):
 def test_drag_bounds_the_outage_drift(runs):
     with_drag = np.array([r[0] for r in runs[True]])
     without = np.array([r[0] for r in runs[False]])
-    assert with_drag.mean() < 0.4 * without.mean(), (with_drag, without)   # measured 0.21
+    assert with_drag.mean() < 0.4 * without.mean(), (with_drag, without)   # measured 0.26
     assert all(r[3].counters["drag"] > 400 for r in runs[True])             # 5 Hz airborne
     assert all(r[3].counters["drag"] == 0 for r in runs[False])
     # ESTIMATOR_STATUS's velocity ratio comes from the drag updates once GNSS is gone
@@ -133,7 +133,7 @@ def test_drag_filter_is_consistent(runs):
     nees_p = np.mean([r[1] for r in runs[True]])
     nees_v = np.mean([r[2] for r in runs[True]])
     lo, hi = chi2.ppf([0.025, 0.975], 2 * n) / n
-    assert lo < nees_p < hi, (nees_p, lo, hi)                 # measured 2.0 over 16 seeds
+    assert lo < nees_p < hi, (nees_p, lo, hi)                 # measured 1.24
     assert nees_v < hi, nees_v                                # not overconfident
 
 
@@ -153,12 +153,13 @@ def test_heading_from_gnss_in_motion(flight):
     threshold at that epoch. Before that was required, a fix over it with the INS still
     under it reset the INS velocity to GNSS, and the next epoch "aligned" it against
     itself: 22 deg off with a 0.6 deg sigma on one of these seeds. The sigma now also
-    carries the INS velocity's own cross-track uncertainty."""
+    carries the INS velocity's own cross-track uncertainty. At the end of the flight the
+    heading is within 2.4 deg on all six seeds."""
     tr, _ = flight
     for seed in range(6):
         *_, core = _fly(flight, seed, True, heading_source="gnss")
         sol = core.solution()
         yaw_true = tr.state_at(np.array([sol.t_s])).euler_rad[0, 2]
         err_deg = np.degrees(np.angle(np.exp(1j * (sol.euler_rad[2] - yaw_true))))
-        assert abs(err_deg) < 6.0, (seed, err_deg)               # measured 4.1 at most
+        assert abs(err_deg) < 6.0, (seed, err_deg)               # measured 2.4 at most
         assert core.counters["drag"] > 300                        # after the alignment
