@@ -352,6 +352,12 @@ class FusionCore:
 
         c_pos = cov("dr")
         c_vel = cov("dv") if "dv" in L else cov("dv_h")
+        c_att = cov("psi")
+        if self.gnss.heading_pending[0]:
+            # the heading state is held at zero until the alignment in motion: the heading
+            # itself is unknown, and so reported
+            c_att[2, :] = c_att[:, 2] = 0.0
+            c_att[2, 2] = np.pi**2
         sigma_h = float(np.sqrt(max(c_pos[0, 0] + c_pos[1, 1], 0.0) / 2.0))
         ok = self.modes.mode != "align" and np.isfinite(s.lat_rad[0]) and np.isfinite(s.v_n_mps).all()
         return NavSolution(
@@ -360,7 +366,7 @@ class FusionCore:
             v_n_mps=tuple(map(float, s.v_n_mps[0])), q_nb=tuple(map(float, s.q_nb[0])),
             euler_rad=tuple(map(float, quat_to_euler(s.q_nb[0]))),
             omega_b_radps=tuple(map(float, self._last_omega_b)),
-            cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=cov("psi"),
+            cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=c_att,
             reset_counter=self.reset_counter, quality=quality_from_sigma(sigma_h),
             tau_gnss_s=float(f.est.tau_gnss_s[0]), test_ratios=self._test_ratios())
 

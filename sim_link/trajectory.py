@@ -89,8 +89,39 @@ class Segment:
 
 
 @dataclass(frozen=True)
+class VelocityRamp:
+    """A multirotor's NED velocity changing by ``dv_ned_mps`` over a smooth step."""
+
+    t0_s: float = param(min=0.0, unit="s", doc="from the start of motion")
+    duration_s: float = param(min=0.1, unit="s")
+    dv_ned_mps: tuple[float, float, float] = param(min=-30.0, max=30.0, unit="m/s")
+
+
+@dataclass(frozen=True)
+class YawRateRamp:
+    """A multirotor's yaw rate changing by ``d_rate_dps`` over a smooth step."""
+
+    t0_s: float = param(min=0.0, unit="s", doc="from the start of motion")
+    duration_s: float = param(min=0.1, unit="s")
+    d_rate_dps: float = param(min=-180.0, max=180.0, unit="deg/s")
+
+
+@dataclass(frozen=True)
+class MultirotorPlan:
+    """A multirotor's flight (sim_link.multirotor): velocity and yaw-rate ramps from rest,
+    its rotor drag and a constant wind."""
+
+    mu_per_s: tuple[float, float] = param((0.2, 0.2), min=0.0, max=5.0, unit="1/s",
+                                          doc="drag coefficient, body x and y")
+    wind_ne_mps: tuple[float, float] = param((0.0, 0.0), min=-30.0, max=30.0, unit="m/s")
+    leg: tuple[VelocityRamp, ...] = param(default_factory=tuple)
+    yaw: tuple[YawRateRamp, ...] = param(default_factory=tuple)
+
+
+@dataclass(frozen=True)
 class TrajectoryConfig:
-    """Start point and flight plan of a truth trajectory."""
+    """Start point and flight plan of a truth trajectory: fixed-wing segments, or with
+    ``multirotor`` a multirotor's plan (then only ``hold`` segments, which delay it)."""
 
     lat_deg: float = param(56.3, min=-89.0, max=89.0, unit="deg")
     lon_deg: float = param(44.0, min=-180.0, max=180.0, unit="deg")
@@ -106,8 +137,22 @@ class TrajectoryConfig:
             "(V_ref^2 + c^2) / (V^2 + c^2), c = V_ref / 2; default: constant aoa")
     duration_s: float = param(600.0, min=1.0, unit="s", doc="padded with cruise")
     segment: tuple[Segment, ...] = param(default_factory=tuple)
+    multirotor: MultirotorPlan | None = param(None)
+
+    def __post_init__(self):
+        if self.multirotor is not None and any(g.kind != "hold" for g in self.segment):
+            raise ValueError("a multirotor plan takes only 'hold' segments (its delay)")
 
     def build(self) -> "Trajectory":
+        if self.multirotor is not None:
+            from .multirotor import MultirotorTrajectory
+            m, delay = self.multirotor, sum(g.duration_s for g in self.segment)
+            return MultirotorTrajectory(
+                lat_deg=self.lat_deg, lon_deg=self.lon_deg, h_m=self.h_m,
+                heading_deg=self.heading_deg, duration_s=self.duration_s,
+                mu_per_s=m.mu_per_s, wind_ne_mps=m.wind_ne_mps,
+                velocity_ramps=[(r.t0_s + delay, r.duration_s, *r.dv_ned_mps) for r in m.leg],
+                yaw_rate_ramps=[(r.t0_s + delay, r.duration_s, r.d_rate_dps) for r in m.yaw])
         return Trajectory(self.segment, self.lat_deg, self.lon_deg, self.h_m,
                           self.heading_deg, self.speed_mps, self.aoa_deg, self.duration_s,
                           self.aoa_ref_speed_mps)

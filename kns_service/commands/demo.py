@@ -150,6 +150,16 @@ def autopilot_lines(stats_path: Path) -> list[str]:
             f"(sent {c['origin_sent']}, confirmed {c['origin_confirmed']}); low-rate reports {c['rates_low']}"]
 
 
+def _gnss_plan(tl) -> str:
+    """The scenario's GNSS timeline in words (seconds of flight)."""
+    out = f"GNSS from {tl.gnss_on_s:.0f} s"
+    out += "".join(f", out {o.start_s:.0f}-{o.start_s + o.duration_s:.0f} s"
+                   for o in tl.gnss_outage)
+    if tl.gnss_lost_s is not None:
+        out += f", lost for good at {tl.gnss_lost_s:.0f} s, then radar altimeter + Doppler"
+    return out
+
+
 def run_demo(args) -> int:
     from sim_link.emulator import EmulatorConfig, PeerTimeout
     from sim_link.scenario import load_scenario
@@ -175,9 +185,8 @@ def run_demo(args) -> int:
     print(f"KNS demo: the daemon (kns run --config {config.relative_to(ROOT) if config.is_relative_to(ROOT) else config})"
           f" and the device emulator on loopback UDP.\n"
           f"Flying {scn.name}: {hold:.0f} s on the ground, then {scn.trajectory.duration_s:.0f} s of flight "
-          f"(GNSS from {scn.timeline.gnss_on_s:.0f} s, lost for good at {scn.timeline.gnss_lost_s:.0f} s, then "
-          f"radar altimeter + Doppler) at x{args.speedup:g}: about {flight_s / args.speedup / 60:.1f} min.",
-          flush=True)
+          f"({_gnss_plan(scn.timeline)}) at x{args.speedup:g}: about "
+          f"{flight_s / args.speedup / 60:.1f} min.", flush=True)
     note = terrain_note(daemon_cfg, config, scn)
     if note:
         print(note, flush=True)

@@ -28,6 +28,10 @@ def run_bench(args) -> int:
     from sim_link.scenario import load_scenario
 
     scn = load_scenario(args.scenario)
+    if scn.trajectory.multirotor is not None:
+        from ..configschema import ConfigError
+        raise ConfigError(f"scenario {scn.name!r} is a multirotor flight: the Monte Carlo bench "
+                          "has no rotor-drag model; fly it with kns demo or kns emulate")
     tables, results = [], []
     with_rvs = scn.timeline.rvs_on_s is not None
     for fcfg in filter_configs(args.config, scn, args.belief):

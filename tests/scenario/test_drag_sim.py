@@ -163,3 +163,28 @@ def test_heading_from_gnss_in_motion(flight):
         err_deg = np.degrees(np.angle(np.exp(1j * (sol.euler_rad[2] - yaw_true))))
         assert abs(err_deg) < 6.0, (seed, err_deg)               # measured 2.4 at most
         assert core.counters["drag"] > 300                        # after the alignment
+
+
+def test_heading_reported_unknown_until_aligned(flight):
+    """While the heading waits for the alignment in motion, the solution says so: yaw
+    variance pi^2 (the filter's own heading state is held at zero meanwhile)."""
+    tr, (t, dth, dv) = flight
+    core = FusionCore(FusionConfig(
+        imu_rate_hz=RATE_HZ, alignment=AlignmentConfig(static_s=8.0, heading_source="gnss",
+                                                       max_rate_dps=5.0)))
+    st = tr.state_at(np.array([9.0]))
+    fix = GnssFix(t_device_s=9.0, t_rx_s=9.0, source="sim", lat_rad=float(st.lat_rad[0]),
+                  lon_rad=float(st.lon_rad[0]), h_m=float(st.h_m[0]), v_ned_mps=(0.0, 0.0, 0.0),
+                  sigma_h_m=1.0, sigma_v_m=2.0, sigma_vel_mps=0.1, fix_type=3, num_sats=12,
+                  ready=True, t_valid_s=9.0)
+    core.push(fix, 0.0)                                  # the initial position
+    for k in range(int(9.5 * RATE_HZ)):                  # at rest: levelled at 8 s
+        core.push(ImuSample(t_device_s=t[k + 1], t_rx_s=t[k + 1], source="sim",
+                            dtheta_b_rad=tuple(dth[k]), dv_b_mps=tuple(dv[k]),
+                            dt_s=1.0 / RATE_HZ), t[k + 1])
+        if k == int(9.0 * RATE_HZ):
+            core.push(fix, 9.0)
+    sol = core.solution()
+    assert sol.mode == "gnss" and core.gnss.heading_pending[0]
+    assert sol.cov_att_rad2[2, 2] == pytest.approx(np.pi**2)
+    assert sol.cov_att_rad2[0, 0] < 1e-3

@@ -76,3 +76,21 @@ def test_bad_flight_plan_is_rejected_with_key_path(tmp_path):
         load_scenario(str(p))
     with pytest.raises(ConfigError, match="unknown scenario"):
         load_scenario("no-such-scenario")
+
+
+def test_multirotor_plan_in_a_scenario_and_its_ground_hold():
+    """config/scenarios/multirotor.toml builds the multirotor truth; leading hold segments
+    (the emulator's ground hold) delay its plan; other segments are refused by name."""
+    from dataclasses import replace
+
+    from sim_link.emulator import ground_hold
+    from sim_link.multirotor import MultirotorTrajectory
+    scn = load_scenario("multirotor")
+    tr = scn.trajectory.build()
+    assert isinstance(tr, MultirotorTrajectory) and tr.duration_s == scn.trajectory.duration_s
+    held = ground_hold(scn, 15.0).trajectory.build()
+    t = np.array([2.0, 10.0, 30.0])
+    assert np.allclose(held.state_at(t + 15.0).v_n_mps, tr.state_at(t).v_n_mps, atol=1e-9)
+    assert np.allclose(held.state_at(np.array([10.0])).v_n_mps, 0.0)
+    with pytest.raises(ValueError, match="only 'hold' segments"):
+        replace(scn.trajectory, segment=(Segment("turn"),))

@@ -13,7 +13,7 @@ from kns_service.config import config_keys, load_config, parse_config_text
 from kns_service.configschema import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
-EXAMPLES = ["loopback.toml", "ardupilot-serial.toml", "px4-udp.toml"]
+EXAMPLES = ["loopback.toml", "loopback-multirotor.toml", "ardupilot-serial.toml", "px4-udp.toml"]
 
 MINIMAL = """
 [[input]]
