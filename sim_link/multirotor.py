@@ -52,9 +52,9 @@ class MultirotorTrajectory(Trajectory):
         ev = [ch.eval(t) for ch in self.velocity]
         return np.stack([e[0] for e in ev], -1), np.stack([e[1] for e in ev], -1)
 
-    def _attitude(self, t):
-        """C_nb (T, 3, 3) at times t: thrust along -z_b, drag in the x-y plane."""
-        v, a = self._velocity(t)
+    def _attitude(self, t, v, a):
+        """C_nb (T, 3, 3) at times t (s) with the NED velocity v (m/s) and its rate a
+        (m/s^2) there: thrust along -z_b, drag in the x-y plane."""
         lat, h = np.full(t.shape, self.lat0_rad), np.full(t.shape, self.h0_m)
         w_en = earth.omega_en_n(lat, h, v)
         f_n = a + cross(2.0 * self._w_ie + w_en, v) - self._g_n
@@ -78,8 +78,9 @@ class MultirotorTrajectory(Trajectory):
     def _kinematics(self, t):
         t = np.asarray(t, dtype=float)
         v, a = self._velocity(t)
-        euler = dcm_to_euler(self._attitude(t))
+        euler = dcm_to_euler(self._attitude(t, v, a))
         h = _RATE_STEP_S
-        d = dcm_to_euler(self._attitude(t + h)) - dcm_to_euler(self._attitude(t - h))
+        d = (dcm_to_euler(self._attitude(t + h, *self._velocity(t + h)))
+             - dcm_to_euler(self._attitude(t - h, *self._velocity(t - h))))
         euler_rate = np.angle(np.exp(1j * d)) / (2.0 * h)          # wrapped differences
         return v, a, euler, euler_rate

@@ -59,8 +59,9 @@ def drag_measurement(nav, layout, t_s: float, f_b_mps2, cfg: DragConfig):
     C_bn = np.swapaxes(quat_to_dcm(q), -1, -2)
     v_rel_n = v_n - w_n
     v_rel_b = np.einsum("bij,bj->bi", C_bn, v_rel_n)
+    f_xy = np.asarray(f_b_mps2, float)[:, :2]
     f_hat = -mu * v_rel_b[:, :2] + nav.est.extra["drag_c"]
-    z = f_hat - np.asarray(f_b_mps2, float)[:, :2]
+    z = f_hat - f_xy
     M = mu[:, :, None] * C_bn[:, :2, :]
     B, eye = nav.B, np.broadcast_to(np.eye(2), (nav.B, 2, 2))
     H = np.zeros((B, 2, layout.n))
@@ -72,8 +73,7 @@ def drag_measurement(nav, layout, t_s: float, f_b_mps2, cfg: DragConfig):
     if "ba" in layout:
         H[:, :, layout["ba"].start:layout["ba"].start + 2] = -eye
     if "sa" in layout:
-        H[:, :, layout["sa"].start:layout["sa"].start + 2] = -eye * np.asarray(
-            f_b_mps2, float)[:, None, :2]
+        H[:, :, layout["sa"].start:layout["sa"].start + 2] = -eye * f_xy[:, None, :]
     R = np.broadcast_to(np.eye(2) * cfg.sigma_mps2**2, (B, 2, 2))
     return z, H, R
 

@@ -53,9 +53,12 @@ class GnssControl:
         again = valid & self.acquired & ((self.consecutive_rejections >= self.reacquire_after)
                                          | gap)
         # the alignment compares the two velocity directions: both must be fast enough, or
-        # the reset to the fix would leave nothing to compare at the next epoch
-        v_ins = filt.history_at(np.full(filt.B, ep.t_s) - filt.est.tau_gnss_s)[0]
-        speed_ins = np.hypot(v_ins[:, 0], v_ins[:, 1])
+        # the reset to the fix would leave nothing to compare at the next epoch (only
+        # while the heading is pending does the INS speed matter)
+        speed_ins = np.zeros(filt.B)
+        if self.heading_pending.any():
+            v_ins = filt.history_at(np.full(filt.B, ep.t_s) - filt.est.tau_gnss_s)[0]
+            speed_ins = np.hypot(v_ins[:, 0], v_ins[:, 1])
         late_heading = (valid & self.acquired & ~again & self.heading_pending
                         & (np.minimum(speed_gnss, speed_ins) >= HEADING_ALIGN_MIN_SPEED_MPS))
         # with the heading unknown the INS velocity has no direction: fuse only at rest

@@ -297,40 +297,44 @@ class NavFilter:
         """INS velocity v_n (m/s), kinematic acceleration dv_n/dt (m/s^2) and specific
         force f_n (m/s^2) at times t_s (B,), interpolated from the IMU-rate history; with
         ``with_attitude`` also q_nb."""
-        v, a, f, _, q = self._interpolate(t_s)
-        return (v, a, f, q) if with_attitude else (v, a, f)
+        hist = self._history()
+        if hist is None:                                      # just reset: the present only
+            s, zero = self.ins.state, np.zeros((self.B, 3))
+            return (s.v_n_mps, zero, zero, s.q_nb) if with_attitude else (s.v_n_mps, zero, zero)
+        at, t = self._interpolator(hist, t_s)
+        at_lo, t_lo = self._interpolator(hist, t - 0.5 * ACCEL_BASELINE_S)
+        at_hi, t_hi = self._interpolator(hist, t + 0.5 * ACCEL_BASELINE_S)
+        a = (at_hi(self._hist_v) - at_lo(self._hist_v)) / (t_hi - t_lo)[:, None]
+        out = (at(self._hist_v), a, at(self._hist_f))
+        return out + (quat_normalize(at(self._hist_q)),) if with_attitude else out
 
     def position_at(self, t_s):
         """INS (lat_rad, lon_rad, h_m) at times t_s (B,), from the IMU-rate history."""
-        p = self._interpolate(t_s)[3]
+        hist = self._history()
+        if hist is None:
+            s = self.ins.state
+            return s.lat_rad, s.lon_rad, s.h_m
+        p = self._interpolator(hist, t_s)[0](self._hist_p)
         return p[:, 0], p[:, 1], p[:, 2]
 
-    def _interpolate(self, t_s):
-        """(v, a, f, p, q) at t_s (B,) from the ring buffers, gathering only the two
-        bracketing entries of each realization."""
+    def _history(self):
+        """(ring indices in time order, their times) of the history buffers, or None
+        while fewer than two entries are held (just reset)."""
         n = len(self._hist_t)
         order = (np.arange(n) + self._hist_i) % n            # oldest first
-        ring = order[np.isfinite(self._hist_t[order])]        # ring indices in time order
-        s = self.ins.state
-        if len(ring) < 2:                                     # just reset: the present only
-            zero = np.zeros((self.B, 3))
-            return (s.v_n_mps, zero, zero, np.stack([s.lat_rad, s.lon_rad, s.h_m], axis=-1),
-                    s.q_nb)
-        ht = self._hist_t[ring]
-        b = np.arange(self.B)
+        ring = order[np.isfinite(self._hist_t[order])]
+        return (ring, self._hist_t[ring]) if len(ring) >= 2 else None
 
-        def lerp(h, tq):
-            tq = np.clip(tq, ht[0], ht[-1])
-            j = np.clip(np.searchsorted(ht, tq) - 1, 0, len(ht) - 2)
-            w = ((tq - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
-            return h[ring[j], b] * (1 - w) + h[ring[j + 1], b] * w
-
+    def _interpolator(self, hist, t_s):
+        """(interpolate, t): ``interpolate(buffer)`` gives the buffer's value at times t_s
+        (B,), clipped to the history as ``t``, from the two bracketing entries of each
+        realization (found once for every buffer)."""
+        ring, ht = hist
         t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
-        t_lo = np.clip(t - 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
-        t_hi = np.clip(t + 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
-        a = (lerp(self._hist_v, t_hi) - lerp(self._hist_v, t_lo)) / (t_hi - t_lo)[:, None]
-        return (lerp(self._hist_v, t), a, lerp(self._hist_f, t), lerp(self._hist_p, t),
-                quat_normalize(lerp(self._hist_q, t)))
+        j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
+        w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
+        i0, i1, b = ring[j], ring[j + 1], np.arange(self.B)
+        return (lambda h: h[i0, b] * (1 - w) + h[i1, b] * w), t
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True,

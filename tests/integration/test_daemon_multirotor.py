@@ -89,26 +89,15 @@ def _config(port: int, heading_deg: float) -> str:
                                   "wind_psd_m2ps3": 1e-4},
                          "model": {k: v for k, v in dataclasses.asdict(model).items()
                                    if v is not None}}}
-    return f"""
-[[input]]
-name = "fc"
-url = "udp:127.0.0.1:{port}"
-protocol = "mavlink"
-fc = true
-mavlink.allowed_systems = [1]
-
-[timing]
-reorder_window_s = 0.01
-
-[output]
-time_base = "fusion"
-odometry_frame = "LOCAL_FRD"
-estimator_type = "VIO"
-global_position_rate_hz = 80.0     # wall Hz: 10 per second of flight at x8
-
-[health]
-log_period_s = 2.0
-""" + to_toml({"fusion": fusion})
+    return to_toml({
+        "input": [{"name": "fc", "url": f"udp:127.0.0.1:{port}", "protocol": "mavlink",
+                   "fc": True, "mavlink": {"allowed_systems": [1]}}],
+        "timing": {"reorder_window_s": 0.01},
+        # GLOBAL_POSITION_INT in wall Hz: 10 per second of flight at x8
+        "output": {"time_base": "fusion", "odometry_frame": "LOCAL_FRD",
+                   "estimator_type": "VIO", "global_position_rate_hz": 80.0},
+        "health": {"log_period_s": 2.0},
+        "fusion": fusion})
 
 
 def test_daemon_fuses_rotor_drag_through_a_gnss_outage(tmp_path):
