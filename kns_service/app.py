@@ -33,8 +33,6 @@ import gc
 import json
 import logging
 import math
-import socket
-import struct
 import time
 from collections import deque
 from collections.abc import Callable
@@ -48,7 +46,7 @@ from drivers.codecs.mavlink import MavlinkCodec, MavlinkConfig, RawImuScale
 from drivers.codecs.nmea import NmeaCodec, NmeaConfig
 from drivers.codecs.ubx import UbxCodec
 from drivers.samples import TimeSync
-from drivers.transports import TransportClosed, UdpTransport, transport_for_url
+from drivers.transports import UdpTransport, transport_for_url
 from drivers.counters import Reason
 from drivers.validation import Limits, StuckDetector
 
@@ -57,71 +55,26 @@ from .calibration_store import CalibrationStore
 from .config import KINDS, DaemonConfig, InputConfig
 from .nav import calibration as nav_calibration
 from .nav.earth import G0_MPS2
-from .fusion import FusionCore
+from .fusion import FusionCore, aged
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
 from .mavlink_out import MavlinkOutput, sigma_h_v
+from .recorder import INPUT_LAG_MS_MAX, input_flags
 from .timing import KIND_OF, SourceTiming, TimeAligner
 
 log = logging.getLogger(__name__)
 
-UDP_RCVBUF_BYTES = 4 << 20
-SIOCGSTAMPNS = 0x8907            # linux: kernel receive time of the last datagram read
 AUTOPILOT_POLL_S = 0.1
 HEALTH_TICK_MAX_S = 0.25         # the health task wakes at least this often (monotonic s)
-# a kernel receive stamp is plausible from this long before the read (s) ...
-KERNEL_STAMP_MAX_AGE_S = 1.0
-# ... to this long after it (s; realtime - monotonic offset read a moment apart)
-KERNEL_STAMP_MAX_AHEAD_S = 1e-3
+# a UDP receive buffer below this (bytes, as the kernel accounts it: ~0.9 KB per small
+# datagram) cannot hold a 2 s stall of a 1 kHz IMU
+MIN_RCVBUF_BYTES = 3 << 20
+FUSION_SLICE_S = 0.02            # the fusion loop yields to the event loop after this much
+                                 # work (s), so that the sockets keep being drained
 # warm-up without a configured alignment position: (lat rad, lon rad, h m)
 WARMUP_POSITION = (0.8, 0.7, 100.0)
 WARMUP_EXTRA_S = 3.0             # warm-up runs this long past the static alignment (s)
 NOTICE_LOG_LEVEL = {"error": logging.ERROR, "critical": logging.CRITICAL,
                     "warning": logging.WARNING}
-
-
-class KernelReceiveClock:
-    """Receive stamps of a UDP socket from the kernel, on the monotonic clock.
-
-    Handed to a UDP transport as its clock: the transport reads it right after each
-    ``recvfrom``, and ``SIOCGSTAMPNS`` then gives the time the kernel received that datagram
-    (CLOCK_REALTIME, converted with the current realtime - monotonic offset). So a datagram
-    that waited in the socket while the event loop was busy keeps its true arrival time,
-    and sockets with and without a backlog are stamped alike. Falls back to the monotonic
-    clock before the socket is bound, when the ioctl fails, or when the stamp is implausible
-    (a wall-clock step)."""
-
-    def __init__(self, mono: Callable[[], float] = time.monotonic,
-                 wall: Callable[[], float] = time.time) -> None:
-        self._mono, self._wall = mono, wall
-        self._fd: int | None = None
-        self._buf = bytearray(16)
-        self.fallbacks = 0
-
-    def bind(self, sock: socket.socket) -> None:
-        """Stamp datagrams of ``sock`` (the first ioctl switches kernel stamping on)."""
-        import fcntl
-        self._ioctl = fcntl.ioctl
-        self._fd = sock.fileno()
-        try:
-            self._ioctl(self._fd, SIOCGSTAMPNS, self._buf)
-        except OSError:
-            pass
-
-    def __call__(self) -> float:
-        now = self._mono()
-        if self._fd is None:
-            return now
-        try:
-            self._ioctl(self._fd, SIOCGSTAMPNS, self._buf)
-        except OSError:
-            self.fallbacks += 1
-            return now
-        sec, nsec = struct.unpack_from("qq", self._buf)
-        t = sec + nsec * 1e-9 - (self._wall() - now)
-        if not now - KERNEL_STAMP_MAX_AGE_S <= t <= now + KERNEL_STAMP_MAX_AHEAD_S:
-            self.fallbacks += 1
-            return now
-        return t
 
 
 def make_codec(inp: InputConfig):
@@ -182,7 +135,8 @@ class NavPipeline:
 
     ``send(link, frame, t_s)`` takes every output frame; ``on_solution(t_s, sol)`` every
     solution behind an output instant (the predicted one the outputs are built from);
-    ``on_event(t_s, kind, text)`` mode changes and faults; ``prior`` a stored calibration
+    ``on_event(t_s, kind, text)`` mode changes and faults; ``on_admitted(link, sender)``
+    a chunk of ``link`` from ``sender`` with a valid frame of its device; ``prior`` a stored calibration
     for a warm start (kns_service.calibration_store). ``clock`` (monotonic s) is read
     only to measure the latency of the outputs and to stamp TIMESYNC answers; without it
     (replay) the receive time stands in. ``wall_clock`` dates GPS_INPUT only.
@@ -190,7 +144,7 @@ class NavPipeline:
 
     def __init__(self, cfg: DaemonConfig, *, send: Send | None = None,
                  on_solution: Callable | None = None, on_event: Callable | None = None,
-                 clock: Callable[[], float] | None = None,
+                 on_admitted: Callable | None = None, clock: Callable[[], float] | None = None,
                  wall_clock: Callable[[], float] = time.time, prior: dict | None = None) -> None:
         self.cfg = cfg
         self.links = {i.name: Link(i, make_codec(i), frozenset(i.fused_kinds)) for i in cfg.inputs}
@@ -206,24 +160,38 @@ class NavPipeline:
         self._send = send or (lambda link, frame, t_s: None)
         self._on_solution = on_solution or (lambda t_s, sol: None)
         self._on_event = on_event or (lambda t_s, kind, text: None)
+        self._on_admitted = on_admitted or (lambda link, sender: None)
         self._clock = clock
         self._n_transitions = 0
         self.latencies_s: deque[float] = deque(maxlen=200_000)
-        self.counters = {"chunks": 0, "samples": 0, "kind_filtered": 0, "output_instants": 0,
-                         "timesync_answered": 0, "timesync_replies": 0}
+        self.counters = {"chunks": 0, "stale_chunks": 0, "samples": 0, "kind_filtered": 0,
+                         "output_instants": 0, "timesync_answered": 0, "timesync_replies": 0}
+        self._n_restarts = 0
+        self._outputs_owed = False
         self.last_solution = None
         self.stuck = StuckDetector()
 
     # --- the fusion loop ------------------------------------------------------------------
-    def on_chunk(self, link: str, data: bytes, t_rx_s: float) -> None:
-        """Process one chunk received on ``link`` at ``t_rx_s`` (monotonic s)."""
+    def on_chunk(self, link: str, data: bytes, t_rx_s: float, *, lag_ms: int = 0,
+                 outputs: bool = True, sender=None) -> None:
+        """Process one chunk received on ``link`` at ``t_rx_s`` (monotonic s) from
+        ``sender``, ``lag_ms`` after its arrival; ``outputs`` False: a chunk of a backlog
+        being caught up, whose outputs would be stale (none are built). When it holds a
+        valid frame from the link's own device, ``on_admitted(link, sender)`` is called
+        before anything is answered."""
         L = self.links[link]
         L.processed_chunks += 1
         L.last_processed_s = t_rx_s
         self.counters["chunks"] += 1
+        if not outputs:
+            self.counters["stale_chunks"] += 1
         primary = False
         aligner = self.aligner
-        for s in L.codec.feed(data, t_rx_s):
+        admitted = L.codec.frames_admitted
+        samples = L.codec.feed(data, t_rx_s)
+        if L.codec.frames_admitted > admitted:
+            self._on_admitted(link, sender)
+        for s in samples:
             self.counters["samples"] += 1
             if isinstance(s, TimeSync):
                 self._timesync(link, s)
@@ -237,23 +205,53 @@ class NavPipeline:
             if aligner.add(link, s) == "primary":
                 primary = True
         emitted = False
-        if primary:
+        # a backlog's last chunk may be an aiding one: it builds the outputs its stale
+        # predecessors owed
+        self._outputs_owed |= primary and not outputs
+        if outputs and (primary or self._outputs_owed):
+            self._outputs_owed = False
             # outputs first, from the core as it is and the predictor over everything still
             # in the window (the new IMU sample included): the measurement updates that
             # the release below may trigger add nothing to this output's latency, and
             # aiding samples are released right after an output instant, so that their
             # updates are done before the next one is due
-            emitted = self._outputs(t_rx_s)
-        released = aligner.release(hold_aiding=self.last_solution is not None and not emitted)
+            emitted = self._outputs(t_rx_s, lag_ms * 1e-3)
+        released = aligner.release(
+            hold_aiding=outputs and self.last_solution is not None and not emitted)
+        self._clock_restarts(t_rx_s)
         if released:
             push = self.core.push
             for t_s, s in released:
                 push(s, t_s)
+            if self.core.notices:
+                self._notices(t_rx_s)
             if len(self.core.modes.transitions) != self._n_transitions:
                 self._mode_changes(t_rx_s)
 
-    def _outputs(self, t_rx_s: float) -> bool:
-        """Build and send the streams due at ``t_rx_s``; whether it was an output instant."""
+    def _notices(self, t_rx_s: float) -> None:
+        """What the core found (divergence, suspect GNSS, inconsistency): logged, recorded
+        and sent as STATUSTEXT."""
+        for t_s, severity, text in self.core.notices:
+            log.log(NOTICE_LOG_LEVEL.get(severity, logging.INFO), "at t=%.2f s: %s", t_s, text)
+            self._on_event(t_rx_s, "integrity", f"KNS: {text}")
+            self.statustext(f"KNS: {text}", severity, t_rx_s)
+        self.core.notices.clear()
+
+    def _clock_restarts(self, t_rx_s: float) -> None:
+        """A clock model restarted: the filter's covariance grows by the timing
+        uncertainty (``timing.restart_sigma_s``), and it is said."""
+        n = sum(m.restarts for m in self.aligner.domains.values())
+        if n == self._n_restarts:
+            return
+        self._n_restarts = n
+        self.core.time_uncertain(self.cfg.timing.restart_sigma_s)
+        text = "KNS: a device clock restarted; timing uncertain, covariance grown"
+        self._on_event(t_rx_s, "clock", text)
+        self.statustext(text, "warning", t_rx_s)
+
+    def _outputs(self, t_rx_s: float, lag_s: float) -> bool:
+        """Build and send the streams due at ``t_rx_s``, from data that arrived ``lag_s``
+        (monotonic s) ago; whether it was an output instant."""
         names = self.output.due(t_rx_s)
         if not names:
             return False
@@ -261,6 +259,14 @@ class NavPipeline:
         if sol is None:
             return False
         sol = self.aligner.predictor.predict(sol, self._bias())
+        # its age: from when its newest IMU sample was valid (the clock model's time of it:
+        # a link that stalled and delivered in a burst made it older than its arrival) to
+        # now, in the solution's own time (fusion s: device clocks may run K times faster)
+        # beyond the delay a consumer compensates anyway (output.age_tolerance_s, monotonic)
+        age_mono = t_rx_s + lag_s - self.aligner.fusion_to_mono(sol.t_s)
+        excess_mono = age_mono - self.cfg.output.age_tolerance_s
+        sol = aged(sol, max(excess_mono, 0.0) / self.aligner.primary_clock.rate,
+                   self.cfg.output.age_accel_sigma_mps2)
         self.last_solution = sol
         self.counters["output_instants"] += 1
         now = self._clock() if self._clock is not None else t_rx_s
@@ -423,18 +429,19 @@ class App:
             self.calibration = CalibrationStore(self.cfg, self.wall_clock)
             prior = self.calibration.load()
         self.pipeline = NavPipeline(self.cfg, send=self._send, on_solution=self._on_solution,
-                                    on_event=self._on_event, clock=self.clock,
-                                    wall_clock=self.wall_clock, prior=prior)
+                                    on_event=self._on_event, on_admitted=self._accept_peer,
+                                    clock=self.clock, wall_clock=self.wall_clock, prior=prior)
         self._autopilot_wake = asyncio.Event()
         self.autopilot = self._autopilot_link()
-        self._rx_clocks: dict[str, KernelReceiveClock] = {}
         self.transports = {}
+        self._data = asyncio.Event()
         for i in self.cfg.inputs:
-            clock = self.clock
-            if self.cfg.timing.kernel_rx_timestamps and i.url.startswith("udp") \
-                    and self.clock is time.monotonic:
-                clock = self._rx_clocks[i.name] = KernelReceiveClock()
-            self.transports[i.name] = transport_for_url(i.url, clock=clock)
+            # the kernel's stamps are on CLOCK_REALTIME: usable with the real monotonic clock
+            tr = transport_for_url(i.url, clock=self.clock, peer=i.peer,
+                                   kernel_stamps=self.cfg.timing.kernel_rx_timestamps
+                                   and self.clock is time.monotonic)
+            tr.on_data = self._data.set
+            self.transports[i.name] = tr
         self.notify = SdNotify(self.env)
         self.loss = HealthMonitor(self.cfg.health.source_timeout_s)
         self.health_log = HealthMonitor(self.cfg.health.source_timeout_s)
@@ -513,14 +520,16 @@ class App:
                     await tr.open()
                 except OSError as exc:
                     raise StartupError(f"input {name}: cannot open {tr.url}: {exc}") from exc
-                if isinstance(tr, UdpTransport):
-                    sock = tr.socket
-                    if sock is not None:
-                        _enlarge_rcvbuf(sock)
-                        if name in self._rx_clocks:
-                            self._rx_clocks[name].bind(sock)
-                log.info("input %s: %s (%s, kinds %s)", name, tr.url, self.cfg.input(name).protocol,
-                         ", ".join(self.cfg.input(name).fused_kinds))
+                buf = (f", receive buffer {tr.rcvbuf_bytes >> 10} KiB"
+                       if isinstance(tr, UdpTransport) else "")
+                log.info("input %s: %s (%s, kinds %s%s)", name, tr.url,
+                         self.cfg.input(name).protocol,
+                         ", ".join(self.cfg.input(name).fused_kinds), buf)
+                if isinstance(tr, UdpTransport) and tr.rcvbuf_bytes < MIN_RCVBUF_BYTES:
+                    log.warning("input %s: receive buffer only %d KiB (net.core.rmem_max): a "
+                                "stall of the daemon may lose datagrams (counted); raise "
+                                "net.core.rmem_max or grant CAP_NET_ADMIN (systemd/README.md)",
+                                name, tr.rcvbuf_bytes >> 10)
             log.info("outputs on %s as system %d component %d: ODOMETRY %g Hz (%s/BODY_FRD, %s), "
                      "GLOBAL_POSITION_INT %g Hz, GPS_INPUT %g Hz, ESTIMATOR_STATUS %g Hz",
                      self.cfg.output_link or "(no link)", self.cfg.output.system_id,
@@ -539,8 +548,7 @@ class App:
             self.ready.set()
             try:
                 async with asyncio.TaskGroup() as tg:
-                    for name, tr in self.transports.items():
-                        tg.create_task(self._reader(name, tr), name=f"reader {name}")
+                    tg.create_task(self._fusion_loop(), name="fusion")
                     if self.cfg.output_link:
                         tg.create_task(self._heartbeat_loop(), name="heartbeat")
                         if self.cfg.timing.timesync:
@@ -641,23 +649,56 @@ class App:
         s["calibration"] = None if c is None else {
             "path": str(c.path), "loaded": c.loaded is not None, "rejected": c.rejected,
             "saves": c.saves, "save_errors": c.save_errors}
-        s["kernel_rx_stamp_fallbacks"] = {n: c.fallbacks for n, c in self._rx_clocks.items()}
         s["autopilot"] = None if self.autopilot is None else self.autopilot.stats()
         return s
 
     # --- tasks ---------------------------------------------------------------------------
-    async def _reader(self, name: str, tr) -> None:
-        """The fusion loop for one input: record, then process each chunk inline."""
-        on_chunk, rec, notify = self.pipeline.on_chunk, self.recorder, self.notify
+    async def _fusion_loop(self) -> None:
+        """The fusion loop: every chunk received on any input, merged in receive-time order
+        (the kernel's stamps: the order they arrived in, whatever the process was doing),
+        recorded, then processed inline. When it runs behind (a backlog waits: the process
+        was starved, stopped, or a link delivered a burst), the chunks are processed as
+        fast as the CPU allows and those that are stale and have newer ones behind them
+        build no outputs; each chunk's lag behind its arrival goes with it (the outputs'
+        age, recorded for replay)."""
+        on_chunk, rec, notify, clock = self.pipeline.on_chunk, self.recorder, self.notify, self.clock
+        stale_ms = self.cfg.timing.output_stale_s * 1e3
+        pending = {name: deque() for name in self.transports}
         while True:
-            try:
-                data, t_rx = await tr.recv()
-            except TransportClosed:
-                return
-            if rec is not None:
-                rec.input(name, t_rx, data)
-            on_chunk(name, data, t_rx)
-            notify.watchdog(t_rx)
+            await self._data.wait()
+            self._data.clear()
+            for name, tr in self.transports.items():
+                pending[name].extend(tr.drain())
+            t_slice = clock()
+            while True:
+                heads = [(q[0][1], name) for name, q in pending.items() if q]
+                if not heads:
+                    break
+                name = min(heads)[1]
+                data, t_rx, sender = pending[name].popleft()
+                now = clock()
+                lag_ms = min(max(int(round((now - t_rx) * 1e3)), 0), INPUT_LAG_MS_MAX)
+                outputs = lag_ms <= stale_ms or len(heads) == 1 and not pending[name]
+                if rec is not None:
+                    rec.input(name, t_rx, data, input_flags(lag_ms, outputs))
+                on_chunk(name, data, t_rx, lag_ms=lag_ms, outputs=outputs, sender=sender)
+                notify.watchdog(t_rx)
+                if now - t_slice > FUSION_SLICE_S:
+                    await asyncio.sleep(0)               # let the sockets be read
+                    for n, tr in self.transports.items():
+                        pending[n].extend(tr.drain())
+                    t_slice = clock()
+
+    def _accept_peer(self, name: str, sender) -> None:
+        """A datagram from ``sender`` held a valid frame of the link's own device: the link
+        answers it (unless pinned)."""
+        tr = self.transports[name]
+        if isinstance(tr, UdpTransport) and sender is not None and sender != tr.peer:
+            before = tr.peer
+            tr.accept_peer(sender)
+            if tr.peer != before:
+                log.info("input %s: answering %s:%d%s", name, sender[0], sender[1],
+                         f" (was {before[0]}:{before[1]})" if before else "")
 
     async def _heartbeat_loop(self) -> None:
         period = 1.0 / self.cfg.output.heartbeat_rate_hz
@@ -746,14 +787,6 @@ class App:
                 self.recorder.flush()
             if self.calibration is not None and cal.due(now):
                 self.save_calibration("periodic")
-
-
-def _enlarge_rcvbuf(sock: socket.socket) -> None:
-    """Ask for a larger UDP receive buffer (bursts at 1 kHz); capped by net.core.rmem_max."""
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
-    except OSError as exc:
-        log.debug("SO_RCVBUF: %s", exc)
 
 
 def _version() -> str:

@@ -28,6 +28,8 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers.transports import parse_host_port
+
 from .autopilot import AutopilotConfig, apply_profile
 from .configschema import ConfigError, build, param
 from .fusion import FusionConfig
@@ -149,6 +151,10 @@ class InputConfig:
     nmea_sentences: tuple[str, ...] = param(NMEA_SENTENCES, choices=NMEA_SENTENCES,
                                             doc="NMEA sentences completing an epoch")
     mavlink: MavlinkInputConfig = param(default_factory=MavlinkInputConfig)
+    peer: str = param("", doc="udp: (listening) only: HOST:PORT that replies and outputs go "
+                              "to, pinned; empty = the sender of the latest valid frame from "
+                              "the link's own system (datagrams from anyone else, or that "
+                              "hold no valid frame, never move it)")
 
     @property
     def clock_domain(self) -> str:
@@ -171,8 +177,16 @@ class TimingConfig:
     squares, offset by the lower envelope of the receive delays."""
 
     kernel_rx_timestamps: bool = param(True, doc="stamp UDP datagrams with the kernel's receive "
-                                                 "time (SIOCGSTAMPNS) rather than when the event "
-                                                 "loop reads them")
+                                                 "time (SO_TIMESTAMPNS) rather than when the "
+                                                 "event loop reads them")
+    output_stale_s: float = param(0.05, min=0.0, max=10.0, unit="s",
+                                  doc="catching up: a chunk processed later than this after "
+                                      "its arrival, with newer chunks waiting behind it, "
+                                      "builds no outputs (they would be stale)")
+    restart_sigma_s: float = param(0.1, min=0.0, max=10.0, unit="s",
+                                   doc="timing uncertainty after a clock restart: the filter's "
+                                       "position and velocity covariance grow by what this "
+                                       "much time error does at the current motion")
     primary_imu: str = param("", doc="sample source of the IMU that drives the fusion "
                                      "timeline, e.g. 'fc/HIGHRES_IMU:0'; empty = the first "
                                      "IMU source heard")
@@ -197,8 +211,10 @@ class TimingConfig:
     clock_envelope_rise_s_per_s: float = param(1e-4, min=0.0, max=0.01, unit="s/s",
                                                doc="how fast the delay envelope may rise")
     clock_jump_s: float = param(1.0, min=0.001, max=3600.0, unit="s",
-                                doc="a device time ahead of its model by more than this "
-                                    "(monotonic s), or going backwards, restarts the model")
+                                doc="a device time going back by more than this, or advancing "
+                                    "more than this beyond what its receive times explain "
+                                    "(monotonic s), restarts the clock model; late arrival "
+                                    "never does")
     timesync: bool = param(True, doc="exchange MAVLink TIMESYNC with the flight controller")
     timesync_period_s: float = param(1.0, min=0.05, max=60.0, unit="s")
     timesync_max_rtt_s: float = param(0.05, min=0.0001, max=5.0, unit="s",
@@ -240,6 +256,19 @@ class OutputConfig:
                                  doc="the position streams go quiet while the horizontal "
                                      "1-sigma exceeds this (ArduPilot ignores covariances); "
                                      "0 = no limit")
+    max_age_s: float = param(2.0, min=0.01, max=60.0, unit="s",
+                             doc="the position streams go quiet while the data behind the "
+                                 "solution are older than this (the daemon lags behind "
+                                 "their arrival: starved of CPU, or catching up; s of the "
+                                 "fusion timeline)")
+    age_tolerance_s: float = param(0.02, min=0.0, max=10.0, unit="s",
+                                   doc="delay of an output behind its data (monotonic s) that "
+                                       "a consumer compensates anyway (VISO_DELAY_MS): the "
+                                       "covariance grows only for the age beyond it")
+    age_accel_sigma_mps2: float = param(2.0, min=0.0, max=100.0, unit="m/s^2",
+                                        doc="acceleration assumed unknown over a solution's "
+                                            "age: its reported covariance grows by what the "
+                                            "vehicle may have done since")
     gps_input_rate_hz: float = param(0.0, min=0.0, max=20.0, unit="Hz",
                                      doc="GPS_INPUT for ArduPilot GPS1_TYPE=14; 0 = off")
     gps_input_id: int = param(0, min=0, max=255)
@@ -382,6 +411,15 @@ def _cross_check(f: _ConfigFile) -> None:
             raise ConfigError(f"config key '{base}.name': duplicate input name {i.name!r}")
         names.add(i.name)
         _check_url(i.url, f"{base}.url")
+        if i.peer:
+            if not i.url.startswith("udp:"):
+                raise ConfigError(f"config key '{base}.peer': only a listening udp: input has a "
+                                  f"reply peer to pin, got url {i.url!r}")
+            try:
+                parse_host_port(i.peer)
+            except ValueError:
+                raise ConfigError(f"config key '{base}.peer': expected HOST:PORT, got "
+                                  f"{i.peer!r}") from None
         bad = [x for x in i.fused_kinds if x not in PROTOCOL_KINDS[i.protocol]]
         if bad:
             raise ConfigError(f"config key '{base}.kinds': protocol {i.protocol!r} provides only "

@@ -32,6 +32,15 @@ IMU_GAP_ACCEL_MPS2 = 3.0        # specific-force change an IMU gap may hide (1 s
 IMU_GAP_PERIODS = 5.0           # an IMU interval over this many nominal periods is a gap
 IMU_INTERVAL_TOLERANCE = 0.5    # periods: a timeline advance this far from the sample's
                                 # own interval replaces it (lost or late samples)
+# aids independent of GNSS whose agreement with the INS is evidence against a GNSS fix that
+# disagrees (GnssControl: no reset onto it); one counts while its latest update, at most
+# this long ago (fusion s), passed the gate and its windowed NIS is consistent
+INDEPENDENT_AIDS = ("doppler", "drag")
+INDEPENDENT_AID_MAX_AGE_S = 2.0
+INCONSISTENT_NOTICE_S = 10.0    # fusion s an update stays inconsistent before it is announced
+# what an inconsistent update scales in the reported covariance (h, v: horizontal and
+# vertical position; vel; att); one not listed scales all four
+INCONSISTENCY_SCALES = {"radar_alt": ("v",), "gnss_pos": ("h", "v")}
 
 
 @dataclass(frozen=True)
@@ -90,7 +99,10 @@ class NavSolution:
     ``test_ratios``: the latest innovation test ratios (NIS / gate threshold; > 1 means
     rejected) of (velocity: GNSS or Doppler, else the rotor-drag model; horizontal
     position: GNSS; vertical position: GNSS (the same 3-D update); height above ground:
-    radar), each NaN when that update has not run in the last ``TEST_RATIO_MAX_AGE_S``."""
+    radar), each NaN when that update has not run in the last ``TEST_RATIO_MAX_AGE_S``.
+    ``age_s``: how much older than a consumer expects the data behind the solution are (the
+    transport's delay and the daemon's lag beyond ``output.age_tolerance_s``; fusion-timeline
+    s; :func:`aged` has grown its covariance by what may happen meanwhile)."""
 
     t_s: float
     mode: str
@@ -109,6 +121,7 @@ class NavSolution:
     quality: int
     tau_gnss_s: float
     test_ratios: tuple[float, float, float, float] = _NO_RATIOS
+    age_s: float = 0.0
 
 
 def quality_from_sigma(sigma_h_m: float) -> int:
@@ -116,6 +129,24 @@ def quality_from_sigma(sigma_h_m: float) -> int:
     if not np.isfinite(sigma_h_m):
         return 0
     return int(np.clip(round(100.0 * (1.0 - np.log10(max(sigma_h_m, 1.0)) / 3.0)), 0, 100))
+
+
+def aged(sol: NavSolution, age_s: float, accel_sigma_mps2: float) -> NavSolution:
+    """``sol`` handed over ``age_s`` (s) after its valid time, to a consumer that takes it as
+    current: the position covariance grows by ``(v age)(v age)^T + (a age^2 / 2)^2 I``
+    (NED, m^2), the velocity covariance by ``(a age)^2 I`` and the attitude covariance by
+    ``(|omega| age)^2 I`` (rad^2), ``a = accel_sigma_mps2`` being the acceleration unknown
+    meanwhile; ``quality`` follows the grown horizontal sigma."""
+    if not age_s > 0.0:
+        return sol
+    v = np.asarray(sol.v_n_mps) * age_s
+    eye = np.eye(3)
+    c_pos = sol.cov_pos_ned_m2 + np.outer(v, v) + (0.5 * accel_sigma_mps2 * age_s**2) ** 2 * eye
+    c_vel = sol.cov_vel_ned_m2ps2 + (accel_sigma_mps2 * age_s) ** 2 * eye
+    c_att = sol.cov_att_rad2 + (float(np.linalg.norm(sol.omega_b_radps)) * age_s) ** 2 * eye
+    sigma_h = float(np.sqrt(max(c_pos[0, 0] + c_pos[1, 1], 0.0) / 2.0))
+    return replace(sol, cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=c_att,
+                   quality=min(sol.quality, quality_from_sigma(sigma_h)), age_s=age_s)
 
 
 @dataclass
@@ -142,7 +173,8 @@ class FusionCore:
         self.reset_counter = 0
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
-                         "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0}
+                         "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
+                         "time_uncertain": 0, "inconsistent_spells": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
@@ -154,16 +186,24 @@ class FusionCore:
             self._position0 = (np.radians(lat), np.radians(lon), float(h))
         self._last_omega_b = np.zeros(3)
         self._last_gnss_resets = 0
+        self._gnss_suspect = False
+        self._inconsistent_since: dict[str, float] = {}    # update name -> fusion s
+        self._announced: set[str] = set()
+        # (fusion time s, severity, text): what the daemon logs and announces
+        self.notices: list[tuple[float, str, str]] = []
 
     # --- the input gate -------------------------------------------------------------
     def push(self, sample, t_valid_s: float) -> None:
         """One sample at its valid time on the fusion timeline (non-decreasing)."""
         if isinstance(sample, ImuSample):
             self._push_imu(sample, t_valid_s)
-        elif isinstance(sample, GnssFix):
-            self._push_gnss(sample, t_valid_s)
-        elif isinstance(sample, (RadarAltitude, DopplerVelocity)):
-            self._push_rvs(sample, t_valid_s)
+        else:
+            if isinstance(sample, GnssFix):
+                self._push_gnss(sample, t_valid_s)
+            elif isinstance(sample, (RadarAltitude, DopplerVelocity)):
+                self._push_rvs(sample, t_valid_s)
+            if self.filter is not None:
+                self._note_consistency()
         if self.t_s is not None:
             self.modes.tick(self.t_s)
 
@@ -205,6 +245,20 @@ class FusionCore:
         self.filter.ins.reset_history()
         return False
 
+    def time_uncertain(self, sigma_t_s: float) -> None:
+        """The timeline may be off by ``sigma_t_s`` (s, 1 sigma; after a clock restart):
+        the position covariance grows by what that much time error does at the current
+        speed, the velocity's by the IMU-gap acceleration over it."""
+        self.counters["time_uncertain"] += 1
+        if self.filter is None or not sigma_t_s > 0.0:
+            return
+        speed = float(np.linalg.norm(self.filter.ins.state.v_n_mps[0]))
+        L = self.filter.layout
+        for block, sigma in (("dr", speed * sigma_t_s), ("dv", IMU_GAP_ACCEL_MPS2 * sigma_t_s),
+                             ("dv_h", IMU_GAP_ACCEL_MPS2 * sigma_t_s)):
+            if block in L:
+                self.filter.inflate(block, sigma)
+
     def _push_imu(self, s: ImuSample, t_s: float) -> None:
         """One IMU sample. The INS integrates the time the timeline advanced since the
         previous sample: when that differs from the sample's own interval by over half a
@@ -238,6 +292,7 @@ class FusionCore:
         if (self.drag is not None and not self.gnss.heading_pending[0]
                 and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
             self.counters["drag"] += 1
+            self._note_consistency()
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
@@ -306,14 +361,43 @@ class FusionCore:
                        None if fix.sigma_v_m is None else np.array([fix.sigma_v_m]),
                        None if fix.sigma_vel_mps is None else np.array([fix.sigma_vel_mps]),
                        has_vertical_velocity=has_vz)
-        was_acquired = bool(self.gnss.acquired[0])
-        self.gnss.handle(self.filter, ep)
-        resets = int(self.gnss.resets[0])
+        g = self.gnss
+        was_acquired = bool(g.acquired[0])
+        diverged, suspect = int(g.divergence_resets[0]), int(g.suspect_epochs[0])
+        evidence = self._independent_evidence(t_s)
+        g.handle(self.filter, ep, independent=evidence is not None)
+        resets = int(g.resets[0])
         if not was_acquired or resets != self._last_gnss_resets:
             self.reset_counter += 1                  # position/velocity step: a discontinuity
             self._last_gnss_resets = resets
-        if self.gnss.consecutive_rejections[0] == 0:
+        if g.divergence_resets[0] != diverged:
+            self.notices.append((t_s, "warning", (
+                f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
+                f"innovation gate with a good fix, no independent aid; reset to GNSS")))
+        if g.suspect_epochs[0] != suspect and not self._gnss_suspect:
+            self._gnss_suspect = True
+            self.notices.append((t_s, "critical", (
+                f"GNSS suspect: {g.reacquire_after} fixes in a row disagree with the INS, "
+                f"which the {evidence} confirms; GNSS not fused")))
+        if g.consecutive_rejections[0] == 0:
+            if self._gnss_suspect:
+                self._gnss_suspect = False
+                self.notices.append((t_s, "info", "GNSS agrees with the INS again: fused"))
             self.modes.gnss_fused(t_s)
+        else:
+            self.modes.gnss_rejected(t_s, "suspect, disagrees with the " + evidence
+                                     if self._gnss_suspect else "")
+
+    def _independent_evidence(self, t_s: float) -> str | None:
+        """The first aid of INDEPENDENT_AIDS that currently sides with the INS (its latest
+        update recent and inside the gate, its windowed NIS consistent), or None."""
+        f = self.filter
+        for name in INDEPENDENT_AIDS:
+            r = f.test_ratios.get(name)
+            if (r is not None and t_s - r[1] <= INDEPENDENT_AID_MAX_AGE_S and r[0][0] <= 1.0
+                    and not f.nis.inconsistent(name)[0]):
+                return {"doppler": "Doppler velocity", "drag": "rotor-drag velocity"}[name]
+        return None
 
     def _push_rvs(self, s, t_s: float) -> None:
         self.counters["rvs"] += 1
@@ -350,9 +434,16 @@ class FusionCore:
                 out[:k, :k] = P[sl, sl]
             return out
 
-        c_pos = cov("dr")
-        c_vel = cov("dv") if "dv" in L else cov("dv_h")
-        c_att = cov("psi")
+        # an update whose windowed NIS exceeds its bound says the filter is overconfident
+        # by that much in what it observes: those covariances are scaled by the worst excess
+        k = {"h": 1.0, "v": 1.0, "vel": 1.0, "att": 1.0}
+        for name, excess in self._excess().items():
+            for part in INCONSISTENCY_SCALES.get(name, ("h", "v", "vel", "att")):
+                k[part] = max(k[part], excess)
+        d = np.sqrt([k["h"], k["h"], k["v"]])
+        c_pos = d[:, None] * cov("dr") * d[None, :]
+        c_vel = k["vel"] * (cov("dv") if "dv" in L else cov("dv_h"))
+        c_att = k["att"] * cov("psi")
         if self.gnss.heading_pending[0]:
             # the heading state is held at zero until the alignment in motion: the heading
             # itself is unknown, and so reported
@@ -369,6 +460,32 @@ class FusionCore:
             cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=c_att,
             reset_counter=self.reset_counter, quality=quality_from_sigma(sigma_h),
             tau_gnss_s=float(f.est.tau_gnss_s[0]), test_ratios=self._test_ratios())
+
+    def _excess(self) -> dict[str, float]:
+        """Per update name, how overconfident it looks (NisMonitor.excess; 1 = consistent)."""
+        nis = self.filter.nis
+        return {n: float(nis.excess(n)[0]) for n in nis.names}
+
+    def _note_consistency(self) -> None:
+        """A notice when an update has been inconsistent for INCONSISTENT_NOTICE_S, and
+        when it is consistent again after one (shorter spells are only counted; the
+        reported covariance is scaled during every spell)."""
+        t = self.filter.t_s
+        for n, k in self._excess().items():
+            since = self._inconsistent_since.get(n)
+            if k > 1.0 and since is None:
+                self._inconsistent_since[n] = t
+                self.counters["inconsistent_spells"] += 1
+            elif k > 1.0 and t - since >= INCONSISTENT_NOTICE_S and n not in self._announced:
+                self._announced.add(n)
+                self.notices.append((t, "warning", (
+                    f"{n} innovations inconsistent for {t - since:.0f} s (windowed NIS "
+                    f"{k:.1f}x the expected): reported covariance scaled by {k:.1f}")))
+            elif k <= 1.0 and since is not None:
+                del self._inconsistent_since[n]
+                if n in self._announced:
+                    self._announced.discard(n)
+                    self.notices.append((t, "info", f"{n} innovations consistent again"))
 
     def _test_ratios(self) -> tuple[float, float, float, float]:
         """(velocity, horizontal position, vertical position, height above ground) test

@@ -12,7 +12,8 @@ IMU's arrivals so that every output carries the state predicted to the newest IM
   triangle of the 6x6 matrix (first element NaN when the filter does not estimate the
   block); ``reset_counter`` = the core's counter + one per resumption after a quiet
   spell, mod 256; ``quality`` 0-100; ``estimator_type`` as configured. Not sent while the
-  solution is invalid or (``max_sigma_h_m``) too uncertain.
+  solution is invalid, built from data older than ``max_age_s``, or (``max_sigma_h_m``)
+  too uncertain.
 - ``GLOBAL_POSITION_INT`` (lat/lon degE7, alt mm MSL, relative_alt mm above the origin,
   velocity cm/s NED, heading cdeg), not sent while invalid.
 - ``GPS_INPUT`` (optional, ArduPilot ``GPS1_TYPE=14``) with accuracies from the
@@ -278,10 +279,11 @@ class MavlinkOutput:
         return [self.pack(self._builders[n](sol, time_usec)) for n in names]
 
     def usable(self, sol) -> bool:
-        """Whether ``sol`` may be sent: valid, and (with a limit) its horizontal 1-sigma
-        within ``max_sigma_h_m`` (m)."""
+        """Whether ``sol`` may be sent: valid, built from data at most ``max_age_s`` old,
+        and (with a limit) its horizontal 1-sigma within ``max_sigma_h_m`` (m)."""
         limit = self.cfg.max_sigma_h_m
-        return sol.valid and not (limit > 0.0 and not sigma_h_v(sol)[0] <= limit)
+        return (sol.valid and sol.age_s <= self.cfg.max_age_s
+                and not (limit > 0.0 and not sigma_h_v(sol)[0] <= limit))
 
     def reset_counter(self, sol) -> int:
         """ODOMETRY reset_counter for ``sol``: the core's resets plus our resumptions."""

@@ -43,6 +43,8 @@ class ModeController:
         self.transitions: list[Transition] = []
         self.last_gnss_s: float | None = None
         self.last_rvs_s: float | None = None
+        self.last_gnss_rejected_s: float | None = None
+        self._gnss_rejected_why = ""
         self.inertial_aid = ""       # what still aids the inertial mode (named in the reason)
 
     def _set(self, t_s: float, new: str, reason: str) -> None:
@@ -57,6 +59,20 @@ class ModeController:
         self.last_gnss_s = t_s
         if self.mode in ("inertial", "rvs"):
             self._set(t_s, "gnss", "GNSS valid")
+
+    def gnss_rejected(self, t_s: float, why: str = "") -> None:
+        """A valid GNSS fix was there but not fused (the innovation gate; ``why`` more)."""
+        self.last_gnss_rejected_s = t_s
+        self._gnss_rejected_why = why
+
+    def _gnss_lapse(self, t_s: float) -> str:
+        """Why GNSS is not fused: rejected while present, or absent / invalid."""
+        rejected = (self.last_gnss_rejected_s is not None
+                    and t_s - self.last_gnss_rejected_s <= self.cfg.gnss_timeout_s)
+        if rejected:
+            why = f": {self._gnss_rejected_why}" if self._gnss_rejected_why else ""
+            return f"GNSS rejected by the innovation gate > {self.cfg.gnss_timeout_s:g} s{why}"
+        return f"GNSS absent or invalid > {self.cfg.gnss_timeout_s:g} s"
 
     def rvs_fused(self, t_s: float) -> None:
         self.last_rvs_s = t_s
@@ -73,10 +89,9 @@ class ModeController:
         """Time passes: leave a mode whose source went quiet."""
         if self.mode == "gnss" and not self._gnss_fresh(t_s):
             if self._rvs_fresh(t_s):
-                self._set(t_s, "rvs", f"GNSS absent or invalid > {self.cfg.gnss_timeout_s:g} s")
+                self._set(t_s, "rvs", self._gnss_lapse(t_s))
             else:
-                self._set(t_s, "inertial", f"GNSS absent or invalid > "
-                          f"{self.cfg.gnss_timeout_s:g} s, no RVS{self._aid()}")
+                self._set(t_s, "inertial", f"{self._gnss_lapse(t_s)}, no RVS{self._aid()}")
         elif self.mode == "rvs" and not self._rvs_fresh(t_s):
             self._set(t_s, "inertial",
                       f"RVS absent or invalid > {self.cfg.rvs_timeout_s:g} s{self._aid()}")

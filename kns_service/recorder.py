@@ -34,6 +34,22 @@ NO_LINK = 255
 MAX_PAYLOAD = 16 << 20
 
 
+# flags of an INPUT record (the header's u16): the processing lag and whether outputs were
+# built for the chunk, so that a replay decides as the live daemon did
+INPUT_LAG_MS_MAX = 0x7FFF        # lag of the chunk's processing behind its receive time, ms
+INPUT_NO_OUTPUTS = 0x8000        # processed in a backlog: no outputs built for it
+
+
+def input_flags(lag_ms: int, outputs: bool) -> int:
+    """The INPUT record flags of a chunk processed ``lag_ms`` after its arrival."""
+    return min(max(int(lag_ms), 0), INPUT_LAG_MS_MAX) | (0 if outputs else INPUT_NO_OUTPUTS)
+
+
+def parse_input_flags(flags: int) -> tuple[int, bool]:
+    """(lag ms, outputs built) of INPUT record flags."""
+    return flags & INPUT_LAG_MS_MAX, not flags & INPUT_NO_OUTPUTS
+
+
 class RecordType(IntEnum):
     """Record types."""
 
@@ -53,6 +69,7 @@ class Record:
     t_s: float
     payload: bytes
     file: str = ""
+    flags: int = 0              # INPUT records: see input_flags
 
 
 # --- solutions ---------------------------------------------------------------------------
@@ -195,10 +212,10 @@ class Recorder:
                 except OSError as exc:
                     log.warning("recorder: cannot remove %s: %s", old, exc)
 
-    def _write(self, rtype: int, link: int, t_s: float, payload: bytes) -> None:
+    def _write(self, rtype: int, link: int, t_s: float, payload: bytes, flags: int = 0) -> None:
         if self._file is None:
             return
-        head = _HEADER.pack(rtype, link, 0, len(payload), t_s)
+        head = _HEADER.pack(rtype, link, flags, len(payload), t_s)
         crc = zlib.crc32(payload, zlib.crc32(head))
         try:
             self._file.write(head)
@@ -215,9 +232,9 @@ class Recorder:
         if self._bytes >= self.max_bytes and rtype != RecordType.SESSION:
             self._rotate()
 
-    def input(self, link: str, t_rx_s: float, data: bytes) -> None:
-        """One received chunk."""
-        self._write(RecordType.INPUT, self._index[link], t_rx_s, data)
+    def input(self, link: str, t_rx_s: float, data: bytes, flags: int = 0) -> None:
+        """One received chunk; ``flags``: :func:`input_flags` of its processing."""
+        self._write(RecordType.INPUT, self._index[link], t_rx_s, data, flags)
 
     def output(self, link: str, t_s: float, frame: bytes) -> None:
         """One sent frame."""
@@ -281,7 +298,8 @@ def _plausible(buf: bytes, i: int) -> int | None:
     if i + _HEADER.size + _CRC.size > len(buf):
         return None
     rtype, _, reserved, length, _ = _HEADER.unpack_from(buf, i)
-    if rtype not in RecordType._value2member_map_ or reserved or length > MAX_PAYLOAD:
+    if rtype not in RecordType._value2member_map_ or length > MAX_PAYLOAD or (
+            reserved and rtype != RecordType.INPUT):
         return None
     end = i + _HEADER.size + length
     if end + _CRC.size > len(buf):
@@ -313,7 +331,7 @@ def read_file(path, stats: ReadStats | None = None):
             stats.corrupt += 1
             i = j
             continue
-        rtype, link, _, length, t_s = _HEADER.unpack_from(buf, i)
+        rtype, link, flags, length, t_s = _HEADER.unpack_from(buf, i)
         payload = buf[i + _HEADER.size:i + _HEADER.size + length]
         i += n
         stats.records += 1
@@ -321,7 +339,7 @@ def read_file(path, stats: ReadStats | None = None):
         if rt is RecordType.SESSION:
             links = json.loads(payload)["links"]
         name = links[link] if link != NO_LINK and link < len(links) else None
-        yield Record(rt, name, t_s, payload, str(p))
+        yield Record(rt, name, t_s, payload, str(p), flags)
 
 
 def session_header(path) -> dict:

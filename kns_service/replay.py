@@ -23,7 +23,8 @@ from drivers.logs.tlog import split_tlog
 
 from .app import NavPipeline
 from .config import DaemonConfig, InputConfig, parse_config_text
-from .recorder import MAGIC, ReadStats, RecordType, read_session, session_files, session_header, unpack_solution
+from .recorder import (MAGIC, ReadStats, RecordType, parse_input_flags, read_session, session_files,
+                       session_header, unpack_solution)
 
 
 @dataclass
@@ -137,7 +138,8 @@ def replay_session(path, config: DaemonConfig | None = None) -> ReplayResult:
     for rec in read_session(first, stats):
         if rec.type is RecordType.INPUT:
             result.chunks += 1
-            pipe.on_chunk(rec.link, rec.payload, rec.t_s)
+            lag_ms, outputs = parse_input_flags(rec.flags)
+            pipe.on_chunk(rec.link, rec.payload, rec.t_s, lag_ms=lag_ms, outputs=outputs)
         elif rec.type is RecordType.SOLUTION:
             result.recorded.append(unpack_solution(rec.payload, fields))
     result.corrupt_records, result.skipped_bytes = stats.corrupt, stats.skipped_bytes

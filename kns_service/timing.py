@@ -58,9 +58,16 @@ class ClockModel:
     receiver falling behind for a while (delays growing, then draining) does not tilt.
 
     ``tau_s``: memory of the rate fit, monotonic s; ``rise_s_per_s``: how
-    fast the envelope may rise; ``jump_s``: a sample earlier than the envelope by more than
-    this (monotonic s), or a device time going back by more than this, restarts the model;
-    ``rate0``: the rate assumed until the samples span ``min_span_s`` of device time.
+    fast the envelope may rise; ``jump_s``: the restart tolerance (monotonic s, see
+    :meth:`observe`); ``rate0``: the rate assumed until the samples span ``min_span_s`` of
+    device time.
+
+    A restart is declared from the device clock itself, never from lateness: the device
+    time going back by more than ``jump_s``, or advancing more than the receive time
+    explains (``(x - x_max) * rate - (y - y(x_max)) > jump_s``: the device clock was
+    set forward). A sample that arrives late -- a stalled link, a starved process, kernel
+    buffering, then a burst -- only sits above the envelope; one that arrives earlier than
+    the envelope predicts becomes its new anchor.
     """
 
     def __init__(self, name: str, *, tau_s: float = 30.0, rise_s_per_s: float = 1e-4,
@@ -84,6 +91,7 @@ class ClockModel:
         self._n = 0
         self._w = self._mx = self._my = self._cxx = self._cxy = 0.0
         self._x_max = -math.inf
+        self._y_at_x_max = 0.0               # receive time of the newest device time
         self._y_last = 0.0
         self._xc = self._yc = 0.0
         self._bins: deque = deque(maxlen=self._n_bins)   # fastest (x, y) of each closed bin
@@ -107,14 +115,17 @@ class ClockModel:
         restarted = False
         if self._n:
             x, y = t_dev_s - self._x0, t_mono_s - self._y0
-            residual = y - self._envelope(x)
-            if x < self._x_max - self.jump_s / self.rate or (
-                    self._rate_fitted and residual < -self.jump_s):
+            step = x - self._x_max
+            unexplained = step * self.rate - (y - self._y_at_x_max)
+            why = ("went back" if step < -self.jump_s / self.rate
+                   else "jumped ahead of its receive times" if unexplained > self.jump_s
+                   else "")
+            if why:
                 self.restarts += 1
                 restarted = True
-                log.warning("clock %s: device time jumped (%.3f s device, %+.3f s against the "
-                            "model); restarting its clock model", self.name, x - self._x_max,
-                            residual)
+                log.warning("clock %s: device time %s (%+.3f s device, %+.3f s unexplained by "
+                            "the receive times); restarting its clock model", self.name, why,
+                            step, unexplained)
         if not self._n or restarted:
             self._start((t_dev_s, t_mono_s))
         x, y = t_dev_s - self._x0, t_mono_s - self._y0
@@ -134,7 +145,8 @@ class ClockModel:
         self._y_last = max(self._y_last, y)
         if not self._n or y <= self._envelope(x):
             self._xc, self._yc = x, y
-        self._x_max = max(self._x_max, x)
+        if x > self._x_max:
+            self._x_max, self._y_at_x_max = x, y
         self._n += 1
         return restarted
 
@@ -243,6 +255,7 @@ class TimeAligner:
         self.t_core_s = -math.inf               # last released, fusion s
         self._t_primary_dev: float | None = None
         self._last_primary_dev: tuple[float, float] | None = None   # (device, rx) s, kept
+        self._primary_restarts = 0              # its domain's restarts at the last IMU sample
         self._heap: list = []
         self._seq = 0
         self.predictor = OutputPredictor()
@@ -339,14 +352,14 @@ class TimeAligner:
             dom.observe(t_dev, t_dev)
         else:
             t_dev = s.t_device_s
-            restarted = dom.observe(t_dev, s.t_rx_s)
+            dom.observe(t_dev, s.t_rx_s)
             last, self._last_primary_dev = self._last_primary_dev, (t_dev, s.t_rx_s)
-            # the IMU's own time stamps jumped against the receive times (the domain's model
-            # may have been restarted already by another message of the same clock that
-            # arrived first); a gap in the data advances both alike and is no jump
-            jumped = last is not None and abs((t_dev - last[0]) * dom.rate
-                                              - (s.t_rx_s - last[1])) > dom.jump_s
-            if (restarted or jumped) and self.t_head_s is not None:
+            # the clock restarted since the previous IMU sample (this one, or another message
+            # of the same clock that arrived first, made the model restart); a gap in the
+            # data, or a late burst after a stall, is no restart
+            restarted = dom.restarts != self._primary_restarts
+            self._primary_restarts = dom.restarts
+            if restarted and self.t_head_s is not None:
                 # the IMU's clock restarted: the timeline continues where it was
                 # the step is the receive-time advance in device seconds: the sample's own
                 # interval came from the jumped clock

@@ -30,6 +30,22 @@ LOOPBACK = ROOT / "config" / "loopback.toml"
 LOOPBACK_PORTS = {"fc": 14550, "imu": 14560, "rvs": 14561, "gnss": 14562}
 
 
+def fault_flight_scenario(motion_s: float = 185.0):
+    """paper-rvs shortened (the fault matrix's flight): its vehicle, sensors and terrain, a
+    take-off run to 45 m/s and alternating 90 deg turns and cruise, GNSS all along."""
+    from dataclasses import replace
+
+    from .scenario import load_scenario
+    from .trajectory import Segment
+    scn = load_scenario("paper-rvs")
+    turns = (Segment("turn", bank_deg=30.0, heading_change_deg=90.0), Segment("cruise", duration_s=10.0),
+             Segment("turn", bank_deg=30.0, heading_change_deg=-90.0), Segment("cruise", duration_s=10.0))
+    segs = (Segment("accelerate", to_speed_mps=45.0, duration_s=20.0),) + turns * 4
+    traj = replace(scn.trajectory, segment=segs, duration_s=motion_s, heading_deg=0.0)
+    tl = replace(scn.timeline, gnss_on_s=0.0, gnss_lost_s=None)
+    return replace(scn, name="paper-rvs-faults", trajectory=traj, timeline=tl)
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port free on ``host`` now."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

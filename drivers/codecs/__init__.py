@@ -12,6 +12,7 @@ class Codec(Protocol):
     """What every codec offers the daemon."""
 
     counters: Counters
+    frames_admitted: int  # valid frames from the link's own device(s): whom the link answers
 
     @property
     def pending_bytes(self) -> int:

@@ -139,6 +139,7 @@ class KnsFrameCodec:
         self.source = source
         self.limits = limits
         self.counters = counters if counters is not None else Counters()
+        self.frames_admitted = 0
         self._deframer = _KnsDeframer(source, self.counters)
         self._sources = {MsgId.IMU: f"{source}/KNS_IMU", MsgId.RVS: f"{source}/KNS_RVS"}
         self._last: dict[int, tuple[int, int]] = {}  # msg id -> (counter, t_device_us)
@@ -170,6 +171,7 @@ class KnsFrameCodec:
             src = self._sources[msg_id]
             if not self._sequence_ok(msg_id, counter, t_us, src):
                 continue
+            self.frames_admitted += 1
             t_dev = t_us / 1e6
             if msg_id == MsgId.IMU:
                 dtx, dty, dtz, dvx, dvy, dvz, interval_us, status = _IMU.unpack_from(frame, HEADER_LEN)

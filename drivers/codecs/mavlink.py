@@ -124,6 +124,8 @@ class MavlinkCodec:
     ``"<source>/<MESSAGE>[:<instance id>]"``. Sequence gaps per (system, component)
     count ``lost_frames`` on ``source``. ``observer(msg, t_rx_s)``, when given, sees every
     admitted message (samples or not: HEARTBEAT, COMMAND_ACK, ...) before it is decoded.
+    ``frames_admitted`` counts the admitted frames of the link's own systems: the allowed
+    ones, or without that list the first system admitted (what a link answers).
     """
 
     def __init__(
@@ -148,6 +150,8 @@ class MavlinkCodec:
         self._last_frame: dict[tuple[int, int], bytes] = {}
         self._signature_ts: dict[tuple[int, int, int], int] = {}
         self._last_t_device_s: dict[str, float] = {}
+        self.frames_admitted = 0
+        self._own_system: int | None = None
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float, list[Sample]], None]] = {
             "HIGHRES_IMU": self._highres_imu,
             "SCALED_IMU": self._scaled_imu,
@@ -217,6 +221,10 @@ class MavlinkCodec:
         self._seq[(sysid, compid)] = seq
         if step > 1:
             self.counters.reject(self.source, Reason.LOST_FRAMES, step - 1)
+        if self._own_system is None:
+            self._own_system = sysid
+        if cfg.allowed_systems is not None or sysid == self._own_system:
+            self.frames_admitted += 1
         return True
 
     def _fresh_signature(self, frame: bytearray, sysid: int, compid: int) -> bool:

@@ -80,6 +80,7 @@ class NmeaCodec:
         self.config = config
         self.limits = limits
         self.counters = counters if counters is not None else Counters()
+        self.frames_admitted = 0
         self._sample_source = f"{source}/NMEA"
         self._buf = bytearray()
         self._parts: dict[str, NMEAMessage] = {}
@@ -122,6 +123,7 @@ class NmeaCodec:
         if not nmea_checksum_ok(sentence):
             self.counters.reject(self.source, Reason.CRC)
             return False
+        self.frames_admitted += 1
         try:
             msg = NMEAReader.parse(sentence + b"\r\n")
         except (NMEAParseError, NMEAMessageError, NMEATypeError, ValueError):

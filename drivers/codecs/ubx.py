@@ -69,6 +69,7 @@ class UbxCodec:
         self.source = source
         self.limits = limits
         self.counters = counters if counters is not None else Counters()
+        self.frames_admitted = 0
         self._deframer = _UbxDeframer(source, self.counters)
         self._sample_source = f"{source}/NAV-PVT"
 
@@ -81,6 +82,7 @@ class UbxCodec:
         """Fixes decoded from ``data`` received at ``t_rx_s`` (monotonic s)."""
         out: list[GnssFix] = []
         for frame in self._deframer.push(data):
+            self.frames_admitted += 1
             if (frame[2], frame[3]) != _NAV_PVT:
                 self.counters.reject(self.source, Reason.IGNORED)
                 continue

@@ -22,11 +22,19 @@ class GnssControl:
     """GNSS acquisition and fusion for the B realizations of a NavFilter.
 
     Acquisition (the first valid fix, ``reacquire_after`` consecutive rejected epochs, the
-    first valid fix after a gap in valid fixes longer than ``gnss_gap_reset_s``, or the
-    first fix in motion while the heading is still unknown): heading from GNSS velocity
-    against the INS velocity (in motion), then position and velocity reset to the fix
-    with the covariance set to match. Each acquisition after the first is a reset,
-    counted in ``resets``."""
+    first valid fix after a gap in valid fixes longer than ``gnss_gap_reset_s``, the next
+    valid fix after :meth:`request_reacquire`, or the first fix in motion while the heading
+    is still unknown): heading from GNSS velocity against the INS velocity (in motion),
+    then position and velocity reset to the fix with the covariance set to match. Each
+    acquisition after the first is a reset, counted in ``resets``.
+
+    A reset after rejected epochs or a gap happens only where no independent aid sides with
+    the INS (``independent`` of :meth:`handle`: e.g. a Doppler velocity fused and
+    consistent) after GNSS and the INS agreed for ``trust_epochs`` fused epochs since the
+    last reset: there the fix that disagrees is suspect, not the INS -- it stays gated
+    out, counted in ``suspect_epochs`` -- and after a gap the next fix goes through the
+    innovation gate like any other. Otherwise persistent rejections mean the solution
+    diverged: the reset is counted in ``divergence_resets``."""
 
     def __init__(self, cfg, batch: int, reacquire_after: int = 10,
                  heading_unknown: bool = False):
@@ -38,20 +46,31 @@ class GnssControl:
         self.resets = np.zeros(batch, int)
         self.reacquire_after = reacquire_after
         self.last_valid_s = np.full(batch, -np.inf)     # previous valid epoch
+        self.forced = np.zeros(batch, bool)             # reset to the next valid fix
+        self.suspect_epochs = np.zeros(batch, int)
+        self.divergence_resets = np.zeros(batch, int)
+        self.trust_epochs = 2 * reacquire_after
+        self.fused_since_reset = np.zeros(batch, int)   # epochs fused inside the gate
 
     def request_reacquire(self, mask=True) -> None:
-        """Re-acquire (reset to) the next valid fix, as after a gap in valid fixes: the
-        caller knows the INS coasted unobserved (e.g. over a gap in the IMU data)."""
-        self.last_valid_s = np.where(mask, -np.inf, self.last_valid_s)
+        """Re-acquire (reset to) the next valid fix whatever the other aids say: the caller
+        knows the INS coasted unobserved (e.g. over a gap in the IMU data)."""
+        self.forced |= np.broadcast_to(mask, self.forced.shape)
 
-    def handle(self, filt, ep: GnssEpoch) -> None:
-        """Process one GNSS epoch."""
+    def handle(self, filt, ep: GnssEpoch, independent=None) -> None:
+        """Process one GNSS epoch. ``independent`` (B,) bool: an aid independent of GNSS
+        currently sides with the INS (see the class docstring); None: none does."""
         valid = np.asarray(ep.valid, bool)
+        independent = (np.zeros(filt.B, bool) if independent is None else np.asarray(independent)
+                       ) & (self.fused_since_reset >= self.trust_epochs)
         speed_gnss = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
         acquire = valid & ~self.acquired
         gap = ep.t_s - self.last_valid_s > self.cfg.gnss_gap_reset_s
-        again = valid & self.acquired & ((self.consecutive_rejections >= self.reacquire_after)
-                                         | gap)
+        stuck = self.consecutive_rejections >= self.reacquire_after
+        again = valid & self.acquired & (self.forced | ((stuck | gap) & ~independent))
+        self.divergence_resets += again & stuck & ~self.forced
+        self.suspect_epochs += valid & self.acquired & stuck & independent & ~self.forced
+        self.forced &= ~valid
         # the alignment compares the two velocity directions: both must be fast enough, or
         # the reset to the fix would leave nothing to compare at the next epoch (only
         # while the heading is pending does the INS speed matter)
@@ -86,6 +105,7 @@ class GnssControl:
         self.consecutive_rejections = np.where(mask, np.where(rejected,
                                                self.consecutive_rejections + 1, 0),
                                                self.consecutive_rejections)
+        self.fused_since_reset += mask & ~rejected
 
     def _acquire(self, filt, ep, mask) -> None:
         cfg, L = self.cfg, filt.layout
@@ -132,6 +152,7 @@ class GnssControl:
             filt.reset_states("psi", 2, 0.0, mask & self.heading_pending)
         self.acquired |= mask
         self.consecutive_rejections[mask] = 0
+        self.fused_since_reset[mask] = 0
 
 
 def _cross_track_sigma_mps(filt, v_n_mps):

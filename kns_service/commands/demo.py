@@ -1,9 +1,12 @@
 """``kns demo``: the main job on an embedded default. Starts the daemon (``kns run --config
 config/loopback.toml``, a subprocess) and the device emulator (in this process) on
 loopback UDP, flies ``paper-rvs`` ten times faster than real time (about two minutes), shows
-a live status line, and ends with the accuracy summary against truth and the path of the
-plot. Exit status 0 when the flight completed with the daemon's outputs scored; non-zero
-(with the reason) when the daemon is not there, does not start, or fails."""
+a live status line, and ends with the accuracy summary against truth, the path of the
+plot and its own verdict: ``PASS`` with its figures, or exit status 1 with a one-line
+reason when the daemon's solution fails its bounds (ODOMETRY's horizontal RMS error
+against truth beyond ``--max-rms-h``, or its mean position NEES beyond ``--max-nees``: a
+covariance that understates the error), or when the daemon is not there, does not start,
+or fails."""
 from __future__ import annotations
 
 import asyncio
@@ -150,6 +153,27 @@ def autopilot_lines(stats_path: Path) -> list[str]:
             f"(sent {c['origin_sent']}, confirmed {c['origin_confirmed']}); low-rate reports {c['rates_low']}"]
 
 
+def verdict(report: dict, *, max_rms_h_m: float, max_nees: float) -> tuple[bool, str]:
+    """(passed, one line) of the daemon's ODOMETRY against truth: its horizontal RMS error
+    (m) and mean position NEES (3 dof) against their bounds."""
+    sc = report.get("scores", {}).get("odometry")
+    if not report.get("completed"):
+        return False, "the flight did not complete"
+    if not sc or not sc["all"]["pos_h_m"]["n"]:
+        return False, "no ODOMETRY from the daemon was scored"
+    a = sc["all"]
+    rms, n = a["pos_h_m"]["rms"], a["pos_h_m"]["n"]
+    nees = a.get("nees_pos_mean")
+    figures = (f"ODOMETRY horizontal RMS {rms:.1f} m (bound {max_rms_h_m:g} m), mean position "
+               f"NEES {'-' if nees is None else f'{nees:.2f}'} (bound {max_nees:g}), {n} scored")
+    if not rms <= max_rms_h_m:
+        return False, f"horizontal RMS error {rms:.1f} m exceeds {max_rms_h_m:g} m; {figures}"
+    if nees is None or not nees <= max_nees:
+        return False, (f"the daemon's covariance understates its error (mean position NEES "
+                       f"{'-' if nees is None else f'{nees:.1f}'} > {max_nees:g}); {figures}")
+    return True, figures
+
+
 def _gnss_plan(tl) -> str:
     """The scenario's GNSS timeline in words (seconds of flight)."""
     out = f"GNSS from {tl.gnss_on_s:.0f} s"
@@ -218,9 +242,11 @@ def run_demo(args) -> int:
         print(f"kns demo: the daemon exited during the flight (status {rc}). Its log:\n{daemon.log_tail()}",
               file=sys.stderr)
         return EXIT_FAILED
-    if not report["completed"] or not report["received"].get("ODOMETRY"):
-        print("kns demo: the flight did not complete with the daemon's outputs scored", file=sys.stderr)
+    ok, line = verdict(report, max_rms_h_m=args.max_rms_h, max_nees=args.max_nees)
+    if not ok:
+        print(f"kns demo: FAIL: {line}", file=sys.stderr)
         return EXIT_FAILED
+    print(f"PASS: {line}")
     return 0
 
 
@@ -236,4 +262,9 @@ def register(sub) -> None:
     add_fc_behaviour_options(p)
     p.add_argument("--wait-peer", type=float, default=90.0,
                    help="wall seconds to wait for the daemon's first HEARTBEAT")
+    p.add_argument("--max-rms-h", type=float, default=30.0, metavar="M",
+                   help="fail when ODOMETRY's horizontal RMS error exceeds this (m, default 30)")
+    p.add_argument("--max-nees", type=float, default=10.0,
+                   help="fail when ODOMETRY's mean position NEES exceeds this (3 dof, ideal "
+                        "3; default 10)")
     p.set_defaults(func=run_demo)

@@ -17,6 +17,7 @@ from ..aiding.radar_altitude import RadarAltitudeConfig
 from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
+from .consistency import NisMonitor
 from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
@@ -170,6 +171,7 @@ class NavFilter:
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
         # latest innovation test ratio per update name: (NIS / gate threshold (B,), t_s)
         self.test_ratios: dict[str, tuple[np.ndarray, float]] = {}
+        self.nis = NisMonitor(B)              # windowed NIS of every update name
 
     # --- covariance ---------------------------------------------------------------
     def _initial_P(self):
@@ -355,6 +357,7 @@ class NavFilter:
         per_source += rejected
         self.counters["updates"] += acc
         self._test_ratio(name, nis, innov.shape[1], thr, considered)
+        self.nis.observe(name, nis, innov.shape[1], considered, thr)
         self.feedback()
         return UpdateStatus(name, innov, nis, acc, rejected)
 

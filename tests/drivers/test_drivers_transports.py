@@ -75,8 +75,12 @@ def test_udp_listen_and_udpout_exchange_with_injected_clock():
         codec = MavlinkCodec("fc")
         samples = await collect(listener, codec, 5)
         assert all(s.t_rx_s == 42.0 and s.source == "fc/HIGHRES_IMU:0" for s in samples)
-        listener.send(b"reply")  # goes to the last sender
+        listener.send(b"before")  # nobody accepted yet: not sent
+        assert listener.stats.tx_no_peer == 6 and listener.peer is None
+        listener.accept_peer(sender.local_address)  # the owner accepted the sender's frames
+        listener.send(b"reply")
         assert await sender.recv() == (b"reply", 7.0)
+        assert listener.stats.peer_changes == 1
         assert listener.stats.rx_chunks == 5 and sender.stats.tx_bytes > 0
         await sender.close()
         await listener.close()
@@ -91,7 +95,7 @@ def test_udp_listener_without_peer_drops_and_counts_send():
         listener = transport_for_url("udp:127.0.0.1:0")
         await listener.open()
         listener.send(b"nobody")
-        assert listener.stats.tx_dropped == 6
+        assert listener.stats.tx_no_peer == 6 and listener.stats.tx_dropped == 0
         await listener.close()
 
     run(body())

@@ -184,11 +184,16 @@ def test_emulator_daemon_end_to_end(tmp_path):
     # reset_counter: bumped at each discontinuity (acquisition), never going back
     rc = [c["to"] for c in ck["reset_counter_changes"]]
     assert 1 <= len(rc) <= 4 and all((b - a) % 256 == 1 for a, b in zip([0] + rc, rc)), ck["reset_counter_changes"]
-    # quality: high under GNSS, falling while coasting on RVS and inertial
-    rows = emu.scorer.series("odometry")
-    t_m, q = rows[:, 0] - t0, rows[:, 6]
-    q_gnss = q[(t_m > 30) & (t_m < GNSS_LOST_S)]
-    blind = (t_m > RVS_BLIND_S[0] + 3) & (t_m < sum(RVS_BLIND_S))
+    # quality: high under GNSS, falling while coasting on RVS and inertial -- judged on the
+    # outputs that arrived fresh (a loaded machine delays some, and their quality falls with
+    # their age: the daemon grows their covariance by what may happen meanwhile)
+    t_m = np.array([m.time_usec * 1e-6 for m in odo]) - fc0 - t0
+    age_s = np.array([fc for fc, m in emu.got if m.get_type() == "ODOMETRY"]) - (t_m + fc0 + t0)
+    q = np.array([m.quality for m in odo])
+    fresh = age_s < 0.1                                   # device s: 10 ms wall at x10
+    q_gnss = q[fresh & (t_m > 30) & (t_m < GNSS_LOST_S)]
+    blind = fresh & (t_m > RVS_BLIND_S[0] + 3) & (t_m < sum(RVS_BLIND_S))
+    assert fresh.mean() > 0.5, f"only {fresh.mean():.0%} of ODOMETRY fresh"
     assert q_gnss.min() >= 80 and q[blind][-1] < q[blind][0] <= q_gnss.max()
     assert np.all(np.diff(q[blind]) <= 0)
     # rates: ODOMETRY and GLOBAL_POSITION_INT at their configured wall rates (from alignment on)
@@ -214,7 +219,9 @@ def test_emulator_daemon_end_to_end(tmp_path):
     # absolute bounds (m, m/s, deg): GNSS 5 / 0.3 once acquired; RVS 30 / 1.5 (the paper's
     # bound on the SKO of the RVS velocity error), attitude 0.5, height 15
     odo_by = report["scores"]["odometry"]["by_mode"]
-    late_gnss = rows[(t_m > 30) & (t_m < GNSS_LOST_S)]
+    rows = emu.scorer.series("odometry")
+    t_r = rows[:, 0] - t0
+    late_gnss = rows[(t_r > 30) & (t_r < GNSS_LOST_S)]
     assert np.max(late_gnss[:, 1]) < 5.0 and np.max(late_gnss[:, 3]) < 0.3
     assert odo_by["rvs"]["pos_h_m"]["max"] < 30.0 and odo_by["rvs"]["vel_mps"]["max"] < 1.5
     assert odo_by["rvs"]["att_deg"]["max"] < 0.5

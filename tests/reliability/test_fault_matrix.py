@@ -23,16 +23,14 @@ from __future__ import annotations
 import json
 import os
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from sim_link.faults import Fault
-from sim_link.loopback_flight import LOOPBACK, fly
-from sim_link.scenario import load_scenario
-from sim_link.trajectory import Segment
+from sim_link.loopback_flight import LOOPBACK, fault_flight_scenario, fly
 
 pytestmark = pytest.mark.skipif(not LOOPBACK.exists(), reason="config/loopback.toml missing")
 
@@ -105,13 +103,7 @@ FLIGHTS = {
 
 def fault_scenario():
     """paper-rvs, shortened: a take-off run and alternating 90 deg turns, GNSS all along."""
-    scn = load_scenario("paper-rvs")
-    turns = (Segment("turn", bank_deg=30.0, heading_change_deg=90.0), Segment("cruise", duration_s=10.0),
-             Segment("turn", bank_deg=30.0, heading_change_deg=-90.0), Segment("cruise", duration_s=10.0))
-    segs = (Segment("accelerate", to_speed_mps=45.0, duration_s=20.0),) + turns * 4
-    traj = replace(scn.trajectory, segment=segs, duration_s=MOTION_S, heading_deg=0.0)
-    tl = replace(scn.timeline, gnss_on_s=0.0, gnss_lost_s=None)
-    return replace(scn, name="paper-rvs-faults", trajectory=traj, timeline=tl)
+    return fault_flight_scenario(MOTION_S)
 
 
 def _count(stats: dict, key: str) -> int:
