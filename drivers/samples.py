@@ -96,6 +96,17 @@ class DopplerVelocity(SampleBase):
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class AttitudeReference(SampleBase):
+    """The autopilot's own attitude estimate (MAVLink ATTITUDE): roll, pitch, yaw (rad) of
+    the body FRD frame in NED, at ``t_device_s`` (its time_boot_ms). KNS aligns in motion
+    from it; it is never fused as a measurement."""
+
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class TimeSync(SampleBase):
     """MAVLink TIMESYNC: ``tc1_ns`` (0 in a request) and ``ts1_ns``, ns.
 
@@ -108,4 +119,4 @@ class TimeSync(SampleBase):
     ts1_ns: int
 
 
-Sample = ImuSample | GnssFix | RadarAltitude | DopplerVelocity | TimeSync
+Sample = ImuSample | GnssFix | RadarAltitude | DopplerVelocity | AttitudeReference | TimeSync

@@ -6,7 +6,8 @@ import math
 from dataclasses import dataclass
 
 from drivers.counters import Counters, Reason
-from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample, TimeSync
+from drivers.samples import (AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample,
+                             TimeSync)
 
 G0_MPS2 = 9.80665  # standard gravity
 
@@ -77,6 +78,13 @@ def _check_doppler(s: DopplerVelocity, lim: Limits) -> Reason | None:
     return None if _within(lim.max_doppler_speed_mps, s.vx_a_mps, s.vz_a_mps) else Reason.OUT_OF_RANGE
 
 
+def _check_attitude(s: AttitudeReference, lim: Limits) -> Reason | None:
+    angles = (s.roll_rad, s.pitch_rad, s.yaw_rad)
+    if not _finite(*angles):
+        return Reason.NON_FINITE
+    return None if all(abs(a) <= 2.0 * math.pi for a in angles) else Reason.OUT_OF_RANGE
+
+
 def check(sample: Sample, lim: Limits) -> Reason | None:
     """Reason to reject ``sample`` under ``lim``, or None if it passes.
 
@@ -93,6 +101,8 @@ def check(sample: Sample, lim: Limits) -> Reason | None:
         return _check_gnss(sample, lim)
     if isinstance(sample, RadarAltitude):
         return _check_radar(sample, lim)
+    if isinstance(sample, AttitudeReference):
+        return _check_attitude(sample, lim)
     return _check_doppler(sample, lim)
 
 

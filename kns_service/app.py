@@ -72,6 +72,7 @@ FUSION_SLICE_S = 0.02            # the fusion loop yields to the event loop afte
                                  # work (s), so that the sockets keep being drained
 # warm-up without a configured alignment position: (lat rad, lon rad, h m)
 WARMUP_POSITION = (0.8, 0.7, 100.0)
+WARMUP_STATIC_S = 1.0            # the warm-up's levelling window (s)
 WARMUP_EXTRA_S = 3.0             # warm-up runs this long past the static alignment (s)
 NOTICE_LOG_LEVEL = {"error": logging.ERROR, "critical": logging.CRITICAL,
                     "warning": logging.WARNING}
@@ -462,6 +463,7 @@ class App:
                              geoid_undulation_m=cfg.output.geoid_undulation_m,
                              on_notice=self._autopilot_notice)
         self.pipeline.links[cfg.output_link].codec.observer = self._on_fc_message
+        self.pipeline.output.origin_hold = link.origin_pending(self.clock())
         return link
 
     def _on_fc_message(self, msg, t_rx_s: float) -> None:
@@ -571,6 +573,8 @@ class App:
         t0 = time.perf_counter()
         try:
             fc = self.cfg.fusion
+            # a short levelling window: what is to be compiled and loaded is the same
+            fc = _replace(fc, alignment=_replace(fc.alignment, static_s=WARMUP_STATIC_S))
             core = FusionCore(fc)
             dt = 1.0 / fc.imu_rate_hz
             pos = fc.alignment.position
@@ -717,7 +721,14 @@ class App:
 
     async def _autopilot_loop(self) -> None:
         out = self.pipeline.output
+        adopted = None
         while True:
+            if self.autopilot.adopted_origin is not None and adopted is None:
+                adopted = self.autopilot.adopted_origin
+                if not out.adopt_origin(adopted):
+                    log.warning("the autopilot's origin differs from output.origin: ODOMETRY "
+                                "keeps the configured one")
+            out.origin_hold = self.autopilot.origin_pending(self.clock())
             origin = out.origin if out.ever_valid else None
             for frame in self.autopilot.poll(self.clock(), origin):
                 self._send(self.cfg.output_link, frame, self.clock())

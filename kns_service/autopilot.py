@@ -47,6 +47,7 @@ IMU_MESSAGES = ("HIGHRES_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "RAW_
 PX4_ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "MOCAP")
 DEFAULT_GNSS_RATE_HZ = 5.0
 DEFAULT_RVS_RATE_HZ = 10.0
+DEFAULT_ATTITUDE_RATE_HZ = 10.0
 ORIGIN_MATCH_E7 = 2                     # echoed origin within 2e-7 deg (~2 cm): confirmed
 ORIGIN_MATCH_MM = 10                    # and altitude within 10 mm
 
@@ -106,6 +107,10 @@ class StreamRatesConfig:
     optical_flow_hz: float | None = param(None, min=0.0, max=200.0, unit="Hz",
                                           doc="OPTICAL_FLOW (the RVS Doppler); default: 10 "
                                               "when the FC link fuses 'doppler', else 0")
+    attitude_hz: float | None = param(None, min=0.0, max=100.0, unit="Hz",
+                                      doc="ATTITUDE (the autopilot's attitude: an in-motion "
+                                          "alignment); default: 10 when the FC link takes "
+                                          "'attitude', else 0")
     system_time_hz: float = param(1.0, min=0.0, max=50.0, unit="Hz",
                                   doc="SYSTEM_TIME (its time_boot_ms going back = a reboot)")
     timesync_hz: float | None = param(None, min=0.0, max=50.0, unit="Hz",
@@ -217,6 +222,8 @@ def stream_plan(ap: AutopilotConfig, fc_kinds, imu_rate_hz: float,
                "warning"),
               ("OPTICAL_FLOW", rate(s.optical_flow_hz, "doppler", DEFAULT_RVS_RATE_HZ), 0.0,
                "warning"),
+              ("ATTITUDE", rate(s.attitude_hz, "attitude", DEFAULT_ATTITUDE_RATE_HZ), 0.0,
+               "notice"),
               ("SYSTEM_TIME", s.system_time_hz, 0.0, "notice"),
               ("TIMESYNC", s.timesync_hz if s.timesync_hz is not None else
                (1.0 if timesync else 0.0), 0.0, "notice")]
@@ -275,6 +282,8 @@ class _Command:
     stream: StreamState | None = None
     attempts: int = 0
     sent_s: float = math.nan
+    refused_severity: str = "warning"       # of the notice when refused (no stream)
+    max_attempts: int | None = None         # sends before it is given up; None: the config's
 
 
 @dataclass
@@ -295,6 +304,7 @@ class AutopilotCounters:
     rates_low: int = 0                # too-low rate episodes reported
     origin_sent: int = 0              # SET_GPS_GLOBAL_ORIGIN frames
     origin_confirmed: int = 0
+    origin_adopted: int = 0           # the autopilot's own origin taken for ODOMETRY
     origin_mismatch: int = 0          # GPS_GLOBAL_ORIGIN echoes not ours
     bad_messages: int = 0             # messages whose handling failed (counted by the daemon)
 
@@ -328,9 +338,14 @@ class AutopilotLink:
         self.received: dict[str, int] = {}          # messages from the autopilot, by name
         self._snapshots: deque[tuple[float, dict[str, int]]] = deque()
         self.origin_e7: tuple[int, int, int] | None = None    # lat degE7, lon degE7, alt mm MSL
-        self.origin_state = "waiting"        # waiting / due / sent / confirmed / unconfirmed
+        # waiting / due / sent / confirmed / unconfirmed; adopted: the autopilot had one
+        self.origin_state = "waiting"
+        #: the autopilot's own origin, adopted for the ODOMETRY frame (lat_rad, lon_rad, h_m
+        #: ellipsoidal), once it answered our request for it
+        self.adopted_origin: tuple[float, float, float] | None = None
         self._origin_sent_s = math.nan
         self._origin_attempts = 0
+        self._first_poll_s = math.nan
 
     # --- input -------------------------------------------------------------------------
     def on_message(self, msg, t_s: float) -> None:
@@ -346,7 +361,10 @@ class AutopilotLink:
         elif name == "SYSTEM_TIME":
             self._system_time(msg, t_s)
         elif name == "GPS_GLOBAL_ORIGIN":
-            self._origin_echo(msg)
+            if self.origin_state == "waiting":
+                self._adopt_origin(msg)
+            else:
+                self._origin_echo(msg)
 
     def _from_target(self, msg) -> bool:
         return self.target is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == self.target
@@ -414,8 +432,29 @@ class AutopilotLink:
         c.acks_refused += 1
         if st is not None:
             st.state = "refused"
-        severity = st.spec.severity if st is not None else "warning"
+        severity = st.spec.severity if st is not None else head.refused_severity
         self._notice(severity, f"KNS: {head.label} refused ({result.removeprefix('MAV_RESULT_')})")
+
+    def origin_pending(self, t_s: float) -> bool:
+        """Whether the ODOMETRY frame is to wait at ``t_s`` (monotonic s) for the
+        autopilot's origin: it was asked and has not answered yet, or no autopilot has been
+        heard yet, for up to ``heartbeat_timeout_s`` after the first poll."""
+        if not self.origin_wanted or self.origin_state != "waiting":
+            return False
+        if self.target is None:
+            return not t_s - self._first_poll_s > self.cfg.heartbeat_timeout_s   # NaN: not yet
+        return any(c.command == mavlink.MAV_CMD_REQUEST_MESSAGE for c in self._queue)
+
+    def _adopt_origin(self, msg) -> None:
+        """The autopilot has an origin already (its EKF set it, or an earlier KNS did):
+        ODOMETRY is to be relative to it, and ours is not sent."""
+        self.origin_e7 = (msg.latitude, msg.longitude, msg.altitude)
+        self.adopted_origin = (math.radians(msg.latitude * 1e-7), math.radians(msg.longitude * 1e-7),
+                               msg.altitude * 1e-3 + self._geoid_m)
+        self.origin_state = "adopted"
+        self.counters.origin_adopted += 1
+        self._notice("info", f"KNS: using the autopilot's origin {msg.latitude * 1e-7:.7f} "
+                             f"{msg.longitude * 1e-7:.7f} {msg.altitude * 1e-3:.1f} m")
 
     def _origin_echo(self, msg) -> None:
         if self.origin_e7 is None or self.origin_state not in ("sent", "unconfirmed"):
@@ -436,10 +475,12 @@ class AutopilotLink:
         self.counters.sessions += 1
         self._queue.clear()
         self._boot_s = None
+        if self.origin_wanted and self.origin_state == "waiting":
+            self._queue.append(self._origin_request())
         for st in self.streams:
             st.state, st.result, st.ack_rtt_s, st.settled_s, st.low = "pending", None, None, math.nan, False
             self._queue.append(self._interval_command(st))
-        if self.origin_state != "waiting":
+        if self.origin_state not in ("waiting", "adopted"):
             self.origin_state = "due"
         self._origin_attempts = 0
         self._snapshots.clear()
@@ -462,6 +503,17 @@ class AutopilotLink:
         return _Command(f"{spec.name} at {spec.rate_hz:g} Hz", mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                         encode, st)
 
+    def _origin_request(self) -> _Command:
+        """MAV_CMD_REQUEST_MESSAGE for GPS_GLOBAL_ORIGIN: an autopilot that has an origin
+        answers with it (refused, FAILED, when it has none yet: then KNS sets it)."""
+        def encode(confirmation: int):
+            return self.out.mav.command_long_encode(
+                *self.target, mavlink.MAV_CMD_REQUEST_MESSAGE, confirmation,
+                float(mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        # the outputs wait for the answer: two tries (an autopilot may not answer at all)
+        return _Command("origin request", mavlink.MAV_CMD_REQUEST_MESSAGE, encode,
+                        refused_severity="info", max_attempts=2)
+
     def _home_command(self) -> _Command:
         lat, lon, alt = self.origin_e7
 
@@ -477,6 +529,8 @@ class AutopilotLink:
         the ODOMETRY frame's origin (lat_rad, lon_rad, h_m ellipsoidal) once KNS's position
         is valid, else None. Also checks the heartbeat and the measured rates."""
         frames: list[bytes] = []
+        if math.isnan(self._first_poll_s):
+            self._first_poll_s = t_s
         if self.target is None:
             return frames
         if self.connected and t_s - self.last_heartbeat_s > self.cfg.heartbeat_timeout_s:
@@ -500,7 +554,8 @@ class AutopilotLink:
             head = self._queue[0]
             if head.attempts and t_s - head.sent_s < self.cfg.ack_timeout_s:
                 return                               # waiting for its ack
-            if head.attempts > self.cfg.command_retries:
+            limit = head.max_attempts if head.max_attempts is not None else self.cfg.command_retries + 1
+            if head.attempts >= limit:
                 self._queue.popleft()
                 c.no_ack += 1
                 if head.stream is not None:
@@ -516,8 +571,10 @@ class AutopilotLink:
             return
 
     def _origin(self, t_s: float, origin_lla, frames: list[bytes]) -> None:
-        if not self.origin_wanted or origin_lla is None:
+        if not self.origin_wanted or origin_lla is None or self.origin_state == "adopted":
             return
+        if self.origin_pending(t_s):
+            return                                   # the autopilot may have one: ask first
         if self.origin_e7 is None:
             lat, lon, h = origin_lla
             self.origin_e7 = (deg_e7(lat), deg_e7(lon), int(round((h - self._geoid_m) * 1e3)))

@@ -35,7 +35,7 @@ from .configschema import ConfigError, build, param
 from .fusion import FusionConfig
 
 PROTOCOLS = ("mavlink", "kns-frames", "ubx", "nmea")
-KINDS = ("imu", "gnss", "radar", "doppler")
+KINDS = ("imu", "gnss", "radar", "doppler", "attitude")
 PROTOCOL_KINDS = {
     "mavlink": KINDS,
     "kns-frames": ("imu", "radar", "doppler"),
@@ -59,6 +59,7 @@ class LatencyConfig:
     gnss: float = param(0.0, min=0.0, max=5.0, unit="s")
     radar: float = param(0.0, min=0.0, max=5.0, unit="s")
     doppler: float = param(0.0, min=0.0, max=5.0, unit="s")
+    attitude: float = param(0.0, min=0.0, max=5.0, unit="s")
 
     def of(self, kind: str) -> float:
         """Latency of ``kind`` (one of KINDS), s."""

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 
 from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
@@ -58,8 +58,21 @@ class AlignmentConfig:
                                 doc="stationarity: largest gyro rate in the window")
     max_accel_dev_mps2: float = param(0.3, min=0.01, unit="m/s^2",
                                       doc="stationarity: largest | |f| - g | in the window")
+    max_still_speed_mps: float = param(0.5, min=0.0, unit="m/s",
+                                       doc="stationarity: a fresh GNSS fix no faster than this")
     position: tuple[float, float, float] | None = param(
         None, doc="initial [lat_deg, lon_deg, h_m]; default: the first GNSS fix")
+    in_motion: str = param("autopilot", choices=("autopilot", "off"),
+                           doc="a vehicle already moving (e.g. the daemon restarted in "
+                               "flight) aligns at once from the autopilot's attitude "
+                               "(ATTITUDE) and a GNSS fix's position and velocity")
+    autopilot_tilt_sigma_deg: float = param(2.0, min=0.01, max=90.0, unit="deg",
+                                            doc="1-sigma of the autopilot's roll and pitch")
+    autopilot_heading_sigma_deg: float = param(5.0, min=0.01, max=180.0, unit="deg",
+                                               doc="1-sigma of the autopilot's yaw")
+    reference_max_age_s: float = param(0.5, min=0.0, max=10.0, unit="s",
+                                       doc="in-motion alignment: the attitude and the fix "
+                                           "at most this old (fusion s)")
 
 
 @dataclass(frozen=True)
@@ -186,6 +199,8 @@ class FusionCore:
             self._position0 = (np.radians(lat), np.radians(lon), float(h))
         self._last_omega_b = np.zeros(3)
         self._last_gnss_resets = 0
+        self._reference: tuple[float, AttitudeReference] | None = None   # autopilot's, fusion s
+        self._fix: tuple[float, GnssFix] | None = None     # the latest valid fix before alignment
         self._gnss_suspect = False
         self._inconsistent_since: dict[str, float] = {}    # update name -> fusion s
         self._announced: set[str] = set()
@@ -202,6 +217,9 @@ class FusionCore:
                 self._push_gnss(sample, t_valid_s)
             elif isinstance(sample, (RadarAltitude, DopplerVelocity)):
                 self._push_rvs(sample, t_valid_s)
+            elif isinstance(sample, AttitudeReference):
+                if sample.valid:
+                    self._reference = (t_valid_s, sample)
             if self.filter is not None:
                 self._note_consistency()
         if self.t_s is not None:
@@ -297,11 +315,17 @@ class FusionCore:
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
         f = dv / dt
-        moving = (np.linalg.norm(dth / dt) > np.radians(a.max_rate_dps)
+        fix = self._fix
+        # moving: the IMU says so, or a fresh fix does (steady cruise looks still to an IMU)
+        gnss_moving = (fix is not None and t_s - fix[0] <= a.reference_max_age_s
+                       and np.hypot(*fix[1].v_ned_mps[:2]) > a.max_still_speed_mps)
+        moving = (gnss_moving or np.linalg.norm(dth / dt) > np.radians(a.max_rate_dps)
                   or abs(np.linalg.norm(f) - G0_MPS2) > a.max_accel_dev_mps2)
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
+            if a.in_motion == "autopilot":
+                self._align_in_motion(t_s)
             return
         w = self._align
         w.f_sum += dv
@@ -310,31 +334,56 @@ class FusionCore:
         if w.t_sum >= a.static_s and self._position0 is not None:
             self._start(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
 
-    def _start(self, f_b, w_b, t_s) -> None:
+    def _align_in_motion(self, t_s: float) -> None:
+        """Align at once from the autopilot's attitude and a GNSS fix, both fresh: the
+        vehicle is moving (no stillness to level in)."""
+        ref, fix, a = self._reference, self._fix, self.cfg.alignment
+        if (ref is None or fix is None or t_s - ref[0] > a.reference_max_age_s
+                or t_s - fix[0] > a.reference_max_age_s):
+            return
+        r, f = ref[1], fix[1]
+        v = f.v_ned_mps
+        self._position0 = (f.lat_rad, f.lon_rad, f.h_m)
+        self._start(None, None, t_s, attitude=(r.roll_rad, r.pitch_rad, r.yaw_rad),
+                    v_n=(v[0], v[1], v[2] or 0.0))
+
+    def _start(self, f_b, w_b, t_s, attitude=None, v_n=(0.0, 0.0, 0.0)) -> None:
+        """Start the filter: levelled at rest from the mean specific force ``f_b`` and rate
+        ``w_b`` (body, m/s^2, rad/s), or in motion from the autopilot's ``attitude``
+        (roll, pitch, yaw rad) and the velocity ``v_n`` (NED, m/s) of a fix."""
         a = self.cfg.alignment
-        roll, pitch = level(f_b)
-        if a.heading_source == "gyrocompass":
-            yaw, how = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading"
-        elif a.heading_source == "config":
-            yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
-        else:
-            yaw, how = 0.0, "levelled, heading from GNSS velocity in motion"
-        lat, lon, h = self._position0
-        nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.zeros((1, 3)),
-                        euler_to_quat(np.array([[roll, pitch, yaw]])))
         fcfg = self.cfg.filter
-        if a.heading_source != "gyrocompass":
-            sigma = np.pi if a.heading_source == "gnss" else np.radians(a.heading_sigma_deg)
-            fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
+        if attitude is not None:
+            roll, pitch, yaw = attitude
+            how = "in motion: the autopilot's attitude, a GNSS fix's position and velocity"
+            fcfg = replace(fcfg, initial=replace(
+                fcfg.initial, tilt_rad=np.radians(a.autopilot_tilt_sigma_deg),
+                heading_rad=np.radians(a.autopilot_heading_sigma_deg)))
+        else:
+            roll, pitch = level(f_b)
+            if a.heading_source == "gyrocompass":
+                yaw, how = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading"
+            elif a.heading_source == "config":
+                yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
+            else:
+                yaw, how = 0.0, "levelled, heading from GNSS velocity in motion"
+            if a.heading_source != "gyrocompass":
+                sigma = np.pi if a.heading_source == "gnss" else np.radians(a.heading_sigma_deg)
+                fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
+        lat, lon, h = self._position0
+        nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
+                        euler_to_quat(np.array([[roll, pitch, yaw]])))
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
         if self.prior:
             self.warm_started = calibration.apply(self.filter, self.prior)
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"
-            if "ba" in self.warm_started:        # level on the compensated accelerometers
-                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])
+            if "ba" in self.warm_started and attitude is None:   # level on the compensated
+                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])   # accelerometers
                 self.filter.ins.state.q_nb = euler_to_quat(np.array([[roll, pitch, yaw]]))
-        self.filter.couple_tilt_to_accel_bias()
-        self.gnss = GnssControl(fcfg, 1, heading_unknown=a.heading_source == "gnss")
+        if attitude is None:
+            self.filter.couple_tilt_to_accel_bias()
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=attitude is None
+                                and a.heading_source == "gnss")
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
@@ -351,6 +400,7 @@ class FusionCore:
             self._position0 = (fix.lat_rad, fix.lon_rad, fix.h_m)
         if self.filter is None:
             self.counters["gnss_before_align"] += 1
+            self._fix = (t_s, fix)
             return
         v = fix.v_ned_mps
         has_vz = v[2] is not None

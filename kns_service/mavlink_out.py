@@ -240,6 +240,9 @@ class MavlinkOutput:
         self.reset_bumps = 0
         self._statustext_id = 0
         self.ever_valid = False
+        #: the position streams wait while True and no origin is known (the autopilot was
+        #: asked for its own)
+        self.origin_hold = False
 
     # --- framing -------------------------------------------------------------------------
     def pack(self, msg) -> bytes:
@@ -263,7 +266,7 @@ class MavlinkOutput:
         """Frames of the streams ``names`` for solution ``sol`` stamped ``time_usec``.
         Position streams stay quiet while ``sol`` is invalid or its horizontal 1-sigma
         exceeds ``max_sigma_h_m``."""
-        if not self.usable(sol):
+        if not self.usable(sol) or (self.origin is None and self.origin_hold):
             if "ODOMETRY" in names:
                 self.counters.suppressed_invalid += 1
                 if not self._quiet and self.ever_valid:
@@ -277,6 +280,17 @@ class MavlinkOutput:
         if self.origin is None:
             self.origin = (sol.lat_rad, sol.lon_rad, sol.h_m)
         return [self.pack(self._builders[n](sol, time_usec)) for n in names]
+
+    def adopt_origin(self, origin_lla: tuple[float, float, float]) -> bool:
+        """Make ``origin_lla`` (lat_rad, lon_rad, h_m ellipsoidal: the autopilot's) the
+        ODOMETRY frame's origin, unless one is configured; a change after outputs went out
+        is a discontinuity (reset_counter). Whether it was taken."""
+        if self.cfg.origin_rad is not None:
+            return False
+        if self.origin is not None and self.ever_valid and self.origin != origin_lla:
+            self.reset_bumps += 1
+        self.origin = origin_lla
+        return True
 
     def usable(self, sol) -> bool:
         """Whether ``sol`` may be sent: valid, built from data at most ``max_age_s`` old,

@@ -224,7 +224,7 @@ class TimesyncEstimator:
 
 
 KIND_OF = {"ImuSample": "imu", "GnssFix": "gnss", "RadarAltitude": "radar",
-           "DopplerVelocity": "doppler"}
+           "DopplerVelocity": "doppler", "AttitudeReference": "attitude"}
 
 
 @dataclass(frozen=True)

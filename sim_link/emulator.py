@@ -56,12 +56,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drivers.codecs.kns_frames import RvsFlags, pack_imu_frame, pack_rvs_frame
 from drivers.codecs.ubx import encode_nav_pvt
-from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 from drivers.transports import Transport, transport_for_url
 
 from .faults import SUPPRESSED, SampleFaults
 from .scenario import Outage, Scenario
 from .scoring import Scorer, write_json, write_plot
+from .sensors import AhrsErrorConfig
 from .sensors.common import MG_MPS2
 from .stream import SimulatedFlight
 from .trajectory import Segment
@@ -75,8 +76,8 @@ PROTOCOLS = ("mavlink", "serial-frames")
 GPS_EPOCH_UNIX_S = 315_964_800          # 1980-01-06T00:00:00Z in Unix seconds
 GPS_MINUS_UTC_S = 18                    # leap seconds, GPS - UTC, since 2017-01-01
 WEEK_S = 604_800
-_IMU, _GNSS, _RVS = 0, 1, 2             # event kinds of the flight
-_DEVICE = {_IMU: "imu", _GNSS: "gnss", _RVS: "rvs"}
+_IMU, _GNSS, _RVS, _ATT = 0, 1, 2, 3    # event kinds of the flight
+_DEVICE = {_IMU: "imu", _GNSS: "gnss", _RVS: "rvs", _ATT: "ahrs"}
 _HIGHRES_IMU_ACC_GYRO = 0x3F
 _DISTANCE_MIN_CM = 20
 _DISTANCE_MAX_CM = 65_000               # u16 cm: the radar height beyond 650 m is out of range
@@ -375,7 +376,9 @@ class Emulator:
             hold = scn.initial.alignment_s if scn.trajectory.speed_mps == 0.0 else 0.0
         self.hold_s = float(hold)
         self.scenario = ground_hold(scn, self.hold_s, gnss_on_ground=cfg.gnss_on_ground)
-        self.flight = SimulatedFlight(self.scenario, seed=cfg.seed)
+        # the flight controller's own attitude estimate (ATTITUDE), mavlink protocol only
+        self.flight = SimulatedFlight(self.scenario, seed=cfg.seed,
+                                      ahrs=AhrsErrorConfig() if cfg.protocol == "mavlink" else None)
         self.traj = self.flight.traj
         self.t_end_s = float(self.traj.duration_s if cfg.duration_s is None
                              else min(cfg.duration_s, self.traj.duration_s))
@@ -410,6 +413,7 @@ class Emulator:
         self._event_iter: Iterator | None = None
         self._gps0_s = gps_seconds_from_utc(cfg.clocks.gps_start_utc)
         self.fc_link = None
+        self.origin_e7: tuple[int, int, int] | None = None    # the FC's origin, once set
         self.device_links: dict = {}
         self.wall_s: float | None = None
         self.cpu_s: float | None = None
@@ -439,6 +443,8 @@ class Emulator:
                 Stream("GPS_RAW_INT", mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, gnss_hz, None),
                 Stream("DISTANCE_SENSOR", mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, rvs_hz, on(rvs_hz)),
                 Stream("OPTICAL_FLOW", mavlink.MAVLINK_MSG_ID_OPTICAL_FLOW, rvs_hz, on(rvs_hz)),
+                Stream("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE, self.flight.ahrs.rate_hz,
+                       on(self.flight.ahrs.rate_hz)),
             ]
         return {s.msg_id: s for s in streams}
 
@@ -523,6 +529,11 @@ class Emulator:
         elif kind == _GNSS:
             self._device_counts["gnss"] += 1
             self._emit_gnss(payload, fc_s)
+        elif kind == _ATT:
+            if self._due(self._stream("ATTITUDE")):
+                msg = self._mav.attitude_encode(round(fc_s * 1e3) & 0xFFFFFFFF, payload.roll_rad,
+                                                payload.pitch_rad, payload.yaw_rad, 0.0, 0.0, 0.0)
+                self._send("ATTITUDE", self._pack(msg), fc_s)
         else:
             self._device_counts["rvs"] += 1
             alt, vel = payload
@@ -657,6 +668,8 @@ class Emulator:
                 self._pending_rvs = s
             elif isinstance(s, DopplerVelocity):
                 yield t_s, _RVS, (self._pending_rvs, s)
+            elif isinstance(s, AttitudeReference):
+                yield t_s, _ATT, s
 
     async def _play(self, first: asyncio.Future) -> None:
         """Send the flight's samples, each when the flight controller's clock reaches its
@@ -778,8 +791,8 @@ class Emulator:
         elif name == "SET_GPS_GLOBAL_ORIGIN":
             self.commands.append({"t_s": self.scorer.sim_time(fc_rx_s), "message": name, "lat_e7": msg.latitude,
                                   "lon_e7": msg.longitude, "alt_mm": msg.altitude})
-            self._send("GPS_GLOBAL_ORIGIN", self._pack(self._mav.gps_global_origin_encode(
-                msg.latitude, msg.longitude, msg.altitude, round(fc_rx_s * 1e6))), fc_rx_s)
+            self.origin_e7 = (msg.latitude, msg.longitude, msg.altitude)
+            self._send_origin(fc_rx_s)
         self.scorer.feed(msg, fc_rx_s)
 
     def _timesync(self, msg, fc_rx_s: float) -> None:
@@ -851,12 +864,21 @@ class Emulator:
             "achieved_hz": None if st is None else st.achieved_hz()})
         return result
 
+    def _send_origin(self, fc_s: float) -> None:
+        lat, lon, alt = self.origin_e7
+        self._send("GPS_GLOBAL_ORIGIN", self._pack(self._mav.gps_global_origin_encode(
+            lat, lon, alt, round(fc_s * 1e6))), fc_s)
+
     def _send_requested(self, msg_id: int, fc_s: float) -> int:
         G = mavlink
         if msg_id == G.MAVLINK_MSG_ID_HEARTBEAT:
             self._send("HEARTBEAT", self._heartbeat(), fc_s)
         elif msg_id == G.MAVLINK_MSG_ID_SYSTEM_TIME:
             self._send("SYSTEM_TIME", self._system_time(fc_s), fc_s)
+        elif msg_id == G.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            if self.origin_e7 is None:
+                return G.MAV_RESULT_FAILED                 # no origin yet (as ArduPilot)
+            self._send_origin(fc_s)
         elif msg_id == G.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             caps = G.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | G.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             msg = self._mav.autopilot_version_encode(caps, 0x04050000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)

@@ -168,16 +168,21 @@ async def _sample_rss(pid: int, period_s: float, out: list, cpu: list) -> None:
 
 def fly(scenario, workdir: Path, *, speedup: float, hold_s: float, faults=(), seed: int = 2,
         overrides: dict | None = None, timeout_s: float = 120.0, rss_period_s: float = 0.0,
-        stop_signal: int = signal.SIGTERM, emulator_cls=Emulator, **emu_kwargs) -> FlightResult:
+        stop_signal: int = signal.SIGTERM, emulator_cls=Emulator, ports: dict | None = None,
+        on_daemon=None, **emu_kwargs) -> FlightResult:
     """Fly ``scenario`` with the daemon; the proxy is put in when a fault needs it. The
-    daemon is stopped with ``stop_signal`` after the flight (SIGKILL: a crash)."""
-    ports = {k: free_udp_port() for k in LOOPBACK_PORTS}
+    daemon is stopped with ``stop_signal`` after the flight (SIGKILL: a crash). ``ports``:
+    the daemon's input ports (name -> UDP port; default free ones); ``on_daemon(proc)`` is
+    called with the daemon's Popen once started (e.g. to starve it)."""
+    ports = ports or {k: free_udp_port() for k in LOOPBACK_PORTS}
     daemon = DaemonProcess(workdir, loopback_config(ports, overrides))
     proxy_faults = tuple(f for f in faults if f.where == "proxy")
     emu_faults = tuple(f for f in faults if f.where == "emulator")
     rss: list = []
     cpu: list = []
     proc = daemon.start()
+    if on_daemon is not None:
+        on_daemon(proc)
 
     async def main():
         proxy = None

@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 
 from .scenario import Scenario
-from .sensors import GnssErrorModel, ImuErrorModel, RvsErrorModel
+from .sensors import AhrsErrorConfig, AhrsErrorModel, GnssErrorModel, ImuErrorModel, RvsErrorModel
 
 CHUNK_S = 10.0
 
@@ -25,6 +25,7 @@ class SimulatedFlight:
     imu_rate_hz: float | None = None
     rvs: bool = True
     traj: object = None          # a truth with state_at/increments_over (default: the plan's)
+    ahrs: AhrsErrorConfig | None = None     # the autopilot's attitude (ATTITUDE) too
 
     def __post_init__(self):
         rng = np.random.default_rng(self.seed)
@@ -34,6 +35,9 @@ class SimulatedFlight:
         self.imu = ImuErrorModel(self.scenario.imu, 1, rng)
         self.gnss = GnssErrorModel(self.scenario.gnss, 1, rng)
         self.rvs_model = RvsErrorModel(self.scenario.rvs, 1, rng)
+        # its own generator: the other models' draws stay those of a flight without it
+        self.ahrs_model = (None if self.ahrs is None else
+                           AhrsErrorModel(self.ahrs, 1, np.random.default_rng((self.seed, 1))))
 
     def gnss_available(self, t_s: float) -> bool:
         """Scenario timeline: GNSS on, not lost, not in a scripted outage."""
@@ -84,9 +88,22 @@ class SimulatedFlight:
                                        vz_a_mps=float(rb.vz_a_mps[j, 0]),
                                        quality=255 if ok else 0)
 
+    def _attitude(self, source: str):
+        rate = self.ahrs.rate_hz
+        t_all = np.arange(1, int(self.traj.duration_s * rate) + 1) / rate
+        for k0 in range(0, t_all.size, int(CHUNK_S * rate)):
+            t = t_all[k0:k0 + int(CHUNK_S * rate)]
+            euler = self.ahrs_model.measure(self.traj, t)
+            for t_s, (roll, pitch, yaw) in zip(t, euler[:, 0]):
+                yield t_s, AttitudeReference(t_device_s=t_s, t_rx_s=t_s, source=source,
+                                             roll_rad=float(roll), pitch_rad=float(pitch),
+                                             yaw_rad=float(yaw))
+
     def samples(self):
         """(t_valid_s, sample) for all devices, merged in time order."""
         streams = [self._imu("sim/imu"), self._gnss("sim/gnss")]
         if self.rvs:
             streams.append(self._rvs("sim/rvs"))
+        if self.ahrs is not None:
+            streams.append(self._attitude("sim/ahrs"))
         return heapq.merge(*streams, key=lambda ts: ts[0])

@@ -20,7 +20,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drivers.codecs.framing import Deframer
 from drivers.counters import Counters, Reason
-from drivers.samples import DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample, TimeSync, Vec3
+from drivers.samples import (AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample,
+                             TimeSync, Vec3)
 from drivers.validation import G0_MPS2, Limits, admit
 
 _STX_V1 = 0xFE
@@ -164,6 +165,7 @@ class MavlinkCodec:
             "DISTANCE_SENSOR": self._distance_sensor,
             "OPTICAL_FLOW": self._optical_flow,
             "TIMESYNC": self._timesync,
+            "ATTITUDE": self._attitude,
         }
 
     @property
@@ -333,6 +335,12 @@ class MavlinkCodec:
             t_valid_s=t_dev,
         )
         admit(out, fix, self.limits, self.counters)
+
+    def _attitude(self, m, t_rx: float, out: list[Sample]) -> None:
+        att = AttitudeReference(t_device_s=m.time_boot_ms / 1e3, t_rx_s=t_rx,
+                                source=f"{self.source}/ATTITUDE", roll_rad=m.roll,
+                                pitch_rad=m.pitch, yaw_rad=m.yaw)
+        admit(out, att, self.limits, self.counters)
 
     def _distance_sensor(self, m, t_rx: float, out: list[Sample]) -> None:
         src = f"{self.source}/DISTANCE_SENSOR:{m.id}"

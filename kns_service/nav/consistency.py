@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri   # chi-square inverse survival function
 
 WINDOW_UPDATES = 50
 PROBABILITY = 0.9999
@@ -46,7 +46,7 @@ class NisMonitor:
     def bound(self, dof: int) -> float:
         """The bound on the weighted mean of NIS / dof for ``dof`` degrees of freedom."""
         nu = dof * (1.0 + self._lam) / (1.0 - self._lam)
-        return float(chi2.ppf(self.probability, nu) / nu)
+        return float(chdtri(nu, 1.0 - self.probability) / nu)
 
     def observe(self, name: str, nis: np.ndarray, dof: int, considered: np.ndarray,
                 gate: float | None) -> None:

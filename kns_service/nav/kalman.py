@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri   # chi-square inverse survival (scipy.stats costs 1 s to import)
 
 
 def discretize(F, q_psd, dt_s):
@@ -59,7 +59,7 @@ def symmetrize(P):
 @functools.lru_cache(maxsize=64)
 def chi2_gate(dof: int, probability: float) -> float:
     """Chi-square threshold of the innovation test (e.g. probability 0.9999)."""
-    return float(chi2.ppf(probability, dof))
+    return float(chdtri(dof, 1.0 - probability))
 
 
 def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):

@@ -153,6 +153,9 @@ class ScriptedFC:
             if result == G.MAV_RESULT_ACCEPTED:
                 self.intervals[stream] = msg.param2 * 1e-6
             self.send(m.command_ack_encode(msg.command, result, 0, 0, *src))
+        elif name == "COMMAND_LONG" and msg.command == G.MAV_CMD_REQUEST_MESSAGE:
+            # the origin asked for: none (ArduPilot before its EKF has one)
+            self.send(m.command_ack_encode(msg.command, G.MAV_RESULT_FAILED, 0, 0, *src))
         elif name == "COMMAND_INT":
             self.send(m.command_ack_encode(msg.command, G.MAV_RESULT_ACCEPTED, 0, 0, *src))
         elif name == "SET_GPS_GLOBAL_ORIGIN" and self.echo_origin:
@@ -619,14 +622,17 @@ def test_emulator_plays_the_flight_controller_refusal_and_reboot(tmp_path):
     before = {r["message"]: r["result"] for r in reqs if r["t_s"] is None or r["t_s"] < t_reboot}
     after = {r["message"]: r["result"] for r in reqs if r["t_s"] is not None and r["t_s"] > t_reboot}
     expected = {"HIGHRES_IMU": "MAV_RESULT_ACCEPTED", "DISTANCE_SENSOR": "MAV_RESULT_DENIED",
-                "OPTICAL_FLOW": "MAV_RESULT_ACCEPTED", "SYSTEM_TIME": "MAV_RESULT_ACCEPTED",
+                "OPTICAL_FLOW": "MAV_RESULT_ACCEPTED", "ATTITUDE": "MAV_RESULT_ACCEPTED",
+                "SYSTEM_TIME": "MAV_RESULT_ACCEPTED",
                 "TIMESYNC": "MAV_RESULT_ACCEPTED"}
     assert before == expected and after == expected
     origins = [c for c in report["commands"] if c.get("message") == "SET_GPS_GLOBAL_ORIGIN"]
     assert len(origins) == 2 and origins[0]["lat_e7"] == origins[1]["lat_e7"]
     assert report["origin"]["source"] == "SET_GPS_GLOBAL_ORIGIN"      # the scorer used it
     c = stats["counters"]
-    assert c["reboots"] == 1 and c["acks_refused"] == 2 and c["origin_confirmed"] == 2
+    # refused: DISTANCE_SENSOR before and after the reboot, and the first request for an origin
+    # (the emulated autopilot had none yet)
+    assert c["reboots"] == 1 and c["acks_refused"] == 3 and c["origin_confirmed"] == 2
     assert "KNS: DISTANCE_SENSOR at 10 Hz refused (DENIED)" in texts
     from kns_service.commands.emulate import origin_lines
     lines = origin_lines(report)
@@ -640,4 +646,4 @@ def test_emulator_plays_the_flight_controller_refusal_and_reboot(tmp_path):
     head, counts = autopilot_lines(tmp_path / "stats.json")
     assert head.startswith("daemon's autopilot link (1/1): HIGHRES_IMU 100 Hz accepted (")
     assert "DISTANCE_SENSOR 10 Hz refused" in head
-    assert "2 refused" in counts and "reboots 1" in counts and "origin confirmed (sent 2, confirmed 2)" in counts
+    assert "3 refused" in counts and "reboots 1" in counts and "origin confirmed (sent 2, confirmed 2)" in counts

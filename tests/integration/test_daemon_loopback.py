@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from test_daemon_support import (DaemonProcess, decode, free_udp_port, last_odometry_time_s,
                                  receive_until, send_paced, short_flight, truth_ned)
 
-SPEEDUP = 16.0
+SPEEDUP = 8.0
 DURATION_S = 140.0
 GNSS_LOST_S = 105.0
 # Accuracy bounds (truth vs ODOMETRY, fusion timeline): GNSS-aided after convergence the
@@ -51,6 +51,9 @@ mavlink.allowed_systems = [1]
 
 [fusion]
 imu_rate_hz = 100.0
+
+[fusion.terrain]
+elevation_m = 100.0          # the paper-rvs scenario's flat ground (its radar heights)
 
 [timing]
 reorder_window_s = 0.01

@@ -272,7 +272,7 @@ def test_fc_side_of_stream_requests_and_timesync():
         cmd(G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_DISTANCE_SENSOR, -1)     # off
         cmd(G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_GPS_RAW_INT, 1_000_000)  # on, 1 Hz
         cmd(G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_OPTICAL_FLOW, 1_000)     # 1 kHz: capped at 10 Hz
-        cmd(G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_ATTITUDE, 100_000)       # not produced
+        cmd(G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_VFR_HUD, 100_000)        # not produced
         cmd(G.MAV_CMD_GET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_HIGHRES_IMU)
         peer.send(peer.mav.timesync_encode(0, 123_456_789))
         peer.send(peer.mav.heartbeat_encode(G.MAV_TYPE_ONBOARD_CONTROLLER, G.MAV_AUTOPILOT_INVALID, 0, 0, 4))
@@ -320,7 +320,7 @@ def test_fc_side_of_stream_requests_and_timesync():
     assert [(r["message"], r["result"]) for r in reqs] == [
         ("HIGHRES_IMU", "MAV_RESULT_ACCEPTED"), ("DISTANCE_SENSOR", "MAV_RESULT_ACCEPTED"),
         ("GPS_RAW_INT", "MAV_RESULT_ACCEPTED"), ("OPTICAL_FLOW", "MAV_RESULT_ACCEPTED"),
-        ("ATTITUDE", "MAV_RESULT_UNSUPPORTED")]
+        ("VFR_HUD", "MAV_RESULT_UNSUPPORTED")]
     assert reqs[0]["achieved_hz"] == pytest.approx(50.0) and reqs[1]["achieved_hz"] is None
     assert reqs[3]["requested_hz"] == pytest.approx(1000.0) and reqs[3]["achieved_hz"] == pytest.approx(10.0)
     assert report["streams"]["HIGHRES_IMU"]["achieved_hz"] == pytest.approx(50.0)

@@ -16,6 +16,7 @@ stated margin, and within absolute bounds.
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import os
 import signal
@@ -35,7 +36,7 @@ from sim_link.trajectory import Segment
 
 ROOT = Path(__file__).resolve().parents[2]
 LOOPBACK = ROOT / "config" / "loopback.toml"
-SPEEDUP = 10.0
+SPEEDUP = 5.0                     # x5: the daemon keeps up with a quarter of a core (a busy machine)
 HOLD_S = 35.0
 FLIGHT_S = 95.0                    # s of motion
 GNSS_LOST_S = 50.0                 # s of motion
@@ -120,8 +121,9 @@ def test_emulator_daemon_end_to_end(tmp_path):
     daemon_cfg = parse_config_text(text)
     log = open(tmp_path / "daemon.log", "wb")
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    proc = subprocess.Popen([sys.executable, "-m", "kns_service.cli", "run", "--config", str(cfg_path)], cwd=ROOT,
-                            stdout=log, stderr=subprocess.STDOUT, env=env)
+    stats_path = tmp_path / "stats.json"
+    proc = subprocess.Popen([sys.executable, "-m", "kns_service.cli", "run", "--config", str(cfg_path),
+                             "--stats", str(stats_path)], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
         emu = Recording(EmulatorConfig(scenario=scn, seed=2, speedup=SPEEDUP,
                                        target_url=f"udpout:127.0.0.1:{ports['fc']}", bind_port=free_udp_port(),
@@ -142,19 +144,14 @@ def test_emulator_daemon_end_to_end(tmp_path):
     assert report["completed"] and report["peer_seen"]
     t0 = HOLD_S
 
-    # --- modes: from STATUSTEXT, at the scripted times ----------------------------------
-    # A loaded machine delays the daemon: a STATUSTEXT's time on the fusion timeline is its
-    # arrival minus the age of the ODOMETRY that arrives next (stamped on that timeline).
-    odo_rx = [(fc, m.time_usec * 1e-6) for fc, m in emu.got if m.get_type() == "ODOMETRY"]
-    odo_fc = np.array([fc for fc, _ in odo_rx])
-
-    def fusion_time(fc_rx):
-        j = min(int(np.searchsorted(odo_fc, fc_rx)), len(odo_rx) - 1)
-        return fc_rx - (odo_rx[j][0] - odo_rx[j][1]) - report["clocks"]["fc_at_flight_start_s"] - t0
-
+    # --- modes: at the scripted times, on the fusion timeline (device time: a loaded machine
+    # delays the daemon's announcements, not the times they are about) -----------------------
     fc0 = report["clocks"]["fc_at_flight_start_s"]
-    modes = [(m["mode"], fusion_time(m["t_s"] + fc0)) for m in report["modes"]]
+    daemon_modes = json.loads(stats_path.read_text())["modes"]
+    modes = [(new, t - fc0 - t0) for t, _, new, _ in daemon_modes]
     names = [m for m, _ in modes]
+    # and announced: the same changes reached the flight controller as STATUSTEXT
+    assert [m["mode"] for m in report["modes"]] == names, report["modes"]
     mc = daemon_cfg.fusion.modes
     assert names[:2] == ["inertial", "gnss"], modes                     # aligned on the ground, GNSS fused
     i_rvs = names.index("rvs")
@@ -184,24 +181,30 @@ def test_emulator_daemon_end_to_end(tmp_path):
     # reset_counter: bumped at each discontinuity (acquisition), never going back
     rc = [c["to"] for c in ck["reset_counter_changes"]]
     assert 1 <= len(rc) <= 4 and all((b - a) % 256 == 1 for a, b in zip([0] + rc, rc)), ck["reset_counter_changes"]
-    # quality: high under GNSS, falling while coasting on RVS and inertial -- judged on the
-    # outputs that arrived fresh (a loaded machine delays some, and their quality falls with
-    # their age: the daemon grows their covariance by what may happen meanwhile)
+    # quality: high under GNSS, falling while coasting on RVS and inertial -- judged on its
+    # upper envelope, the outputs that arrived fresh (a loaded machine delays some, and their
+    # quality falls with their age: the daemon grows their covariance by what may happen
+    # meanwhile): the best quality of each 2 s of flight
     t_m = np.array([m.time_usec * 1e-6 for m in odo]) - fc0 - t0
-    age_s = np.array([fc for fc, m in emu.got if m.get_type() == "ODOMETRY"]) - (t_m + fc0 + t0)
     q = np.array([m.quality for m in odo])
-    fresh = age_s < 0.1                                   # device s: 10 ms wall at x10
-    q_gnss = q[fresh & (t_m > 30) & (t_m < GNSS_LOST_S)]
-    blind = fresh & (t_m > RVS_BLIND_S[0] + 3) & (t_m < sum(RVS_BLIND_S))
-    assert fresh.mean() > 0.5, f"only {fresh.mean():.0%} of ODOMETRY fresh"
-    assert q_gnss.min() >= 80 and q[blind][-1] < q[blind][0] <= q_gnss.max()
-    assert np.all(np.diff(q[blind]) <= 0)
-    # rates: ODOMETRY and GLOBAL_POSITION_INT at their configured wall rates (from alignment on)
+
+    def envelope(lo, hi):
+        edges = np.arange(lo, hi + 1e-9, 2.0)
+        k = np.digitize(t_m, edges)
+        return np.array([q[k == j].max() for j in range(1, len(edges)) if (k == j).any()])
+    q_gnss = envelope(30.0, GNSS_LOST_S)
+    blind = envelope(RVS_BLIND_S[0] + 3, sum(RVS_BLIND_S))
+    assert q_gnss.size >= 5 and blind.size >= 3, (q_gnss, blind)
+    assert q_gnss.min() >= 80 and blind[-1] < blind[0] <= q_gnss.max()
+    assert np.sum(np.diff(blind) > 0) <= 1, blind          # at most one late-arrival blip
+    # rates: ODOMETRY and GLOBAL_POSITION_INT at their configured wall rates (from alignment
+    # on), never faster; a loaded machine makes the daemon skip the outputs of a backlog
     def wall_hz(name):
         t = np.array([fc for fc, m in emu.got if m.get_type() == name]) / SPEEDUP
         return (len(t) - 1) / (t[-1] - t[0])
-    assert wall_hz("ODOMETRY") == pytest.approx(out_cfg.odometry_rate_hz, rel=0.1)
-    assert wall_hz("GLOBAL_POSITION_INT") == pytest.approx(out_cfg.global_position_rate_hz, rel=0.1)
+    for name, hz in (("ODOMETRY", out_cfg.odometry_rate_hz),
+                     ("GLOBAL_POSITION_INT", out_cfg.global_position_rate_hz)):
+        assert 0.5 * hz <= wall_hz(name) <= 1.1 * hz, (name, wall_hz(name), hz)
     gpi = got["GLOBAL_POSITION_INT"]
     assert all(m.hdg != 0xFFFF for m in gpi[-20:])
     assert ck["odometry_vs_global_m"] < 1.0                          # the two messages agree

@@ -4,7 +4,7 @@ loopback UDP, byte-level faults through the fault proxy.
 
 GIVEN the paper-rvs vehicle (its IMU, GNSS and RVS error models and terrain), 12 s on the
 ground, then 185 s of flight: a take-off run to 45 m/s and alternating 90 deg turns and
-cruise, GNSS all along; played at x10 (three flights of about 20 s wall)
+cruise, GNSS all along; played at x5 (three flights of about 40 s wall)
 WHEN each fault is injected in its own window of the flight (three flights of six or seven
 faults, 22 s apart)
 THEN for every fault: the daemon keeps running and exits cleanly; it counts the fault
@@ -34,15 +34,15 @@ from sim_link.loopback_flight import LOOPBACK, fault_flight_scenario, fly
 
 pytestmark = pytest.mark.skipif(not LOOPBACK.exists(), reason="config/loopback.toml missing")
 
-SPEEDUP = 10.0
+SPEEDUP = 5.0                     # x5: the daemon keeps up with a quarter of a core (a busy machine)
 HOLD_S = 12.0
 MOTION_S = 185.0
 FIRST_S, SPACING_S = 25.0, 22.0          # first fault window (s of motion), spacing
 SETTLE_S = 10.0                          # the fault's window is judged until this after it
 RECOVERED_M = 10.0                       # horizontal error bound once recovered, m
 OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0}},
-             # at x10 a wall second is 10 s of flight: report sources silent for 1 s
-             "health": {"log_period_s": 1.0, "source_timeout_s": 0.1},
+             # at x5 a wall second is 5 s of flight: report sources silent for 1 s
+             "health": {"log_period_s": 1.0, "source_timeout_s": 0.2},
              "output": {"global_position_rate_hz": 50.0}}      # 4 scored positions per s of flight
 
 

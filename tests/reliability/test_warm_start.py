@@ -30,7 +30,7 @@ from sim_link.trajectory import Segment
 
 pytestmark = pytest.mark.skipif(not LOOPBACK.exists(), reason="config/loopback.toml missing")
 
-SPEEDUP, HOLD_S = 10.0, 12.0
+SPEEDUP, HOLD_S = 5.0, 12.0               # x5: keeps up on a busy machine
 
 
 def scenario(motion_s):

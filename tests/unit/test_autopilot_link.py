@@ -104,6 +104,16 @@ def decode(frames):
     return [parser.parse_char(f) for f in frames]
 
 
+def no_origin_yet(link, fc, t_s):
+    """The link's first command, the request for the autopilot's origin, refused: the
+    autopilot has none yet (as ArduPilot answers before its EKF has an origin)."""
+    (req,) = decode(link.poll(t_s))
+    assert (req.command, req.param1) == (G.MAV_CMD_REQUEST_MESSAGE, G.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    assert link.origin_pending(t_s)
+    link.on_message(fc.ack(req.command, G.MAV_RESULT_FAILED), t_s + 0.01)
+    assert not link.origin_pending(t_s + 0.01) and link.origin_state == "waiting"
+
+
 def tick(link, fc, t_s, origin=None):
     """A HEARTBEAT at ``t_s``, then the frames the link sends then."""
     link.on_message(fc.heartbeat(), t_s)
@@ -128,6 +138,7 @@ def test_one_command_in_flight_acks_matched_and_retries_bounded():
     assert link.target is None
     link.on_message(fc.heartbeat(), 0.0)
     assert link.target == (1, 1)
+    no_origin_yet(link, fc, 0.05)
     (cmd,) = decode(link.poll(0.1))
     assert (cmd.command, cmd.param1, cmd.param2, cmd.confirmation) == (
         G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAVLINK_MSG_ID_HIGHRES_IMU, 1e4, 0)
@@ -152,6 +163,7 @@ def test_refusal_low_rate_and_reboot_by_boot_time():
     link, notices = make_link()
     fc = Fc()
     link.on_message(fc.heartbeat(), 0.0)
+    no_origin_yet(link, fc, 0.0)
     (cmd,) = decode(link.poll(0.0))
     link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), 0.01)
     (cmd,) = decode(link.poll(0.1))
@@ -176,7 +188,8 @@ def test_refusal_low_rate_and_reboot_by_boot_time():
     link.on_message(fc.system_time(0.2), 6.0)
     assert link.counters.reboots == 1 and link.counters.sessions == 2
     assert [st.state for st in link.streams] == ["pending", "pending"]
-    (cmd,) = decode(link.poll(6.0))
+    no_origin_yet(link, fc, 6.0)                               # asked again: it rebooted
+    (cmd,) = decode(link.poll(6.05))
     assert cmd.param1 == G.MAVLINK_MSG_ID_HIGHRES_IMU and cmd.confirmation == 0
 
 
@@ -184,6 +197,7 @@ def test_origin_once_then_after_reboot_and_echo_confirms():
     link, notices = make_link(streams=())
     fc = Fc()
     link.on_message(fc.heartbeat(), 0.0)
+    no_origin_yet(link, fc, 0.05)
     frames = decode(link.poll(0.1))
     assert [f.get_type() for f in frames] == ["COMMAND_LONG"]          # SYSTEM_TIME request only
     link.on_message(fc.ack(G.MAV_CMD_SET_MESSAGE_INTERVAL, G.MAV_RESULT_ACCEPTED), 0.15)
@@ -206,6 +220,35 @@ def test_origin_once_then_after_reboot_and_echo_confirms():
     assert frames == ["COMMAND_LONG", "SET_GPS_GLOBAL_ORIGIN"]
     assert link.counters.origin_sent == 4 and link.counters.heartbeat_lost == 1
     assert any("reboot (heartbeat back after 4.1 s)" in n[1] for n in notices)
+
+
+def test_the_autopilots_own_origin_is_adopted_not_overwritten():
+    # GIVEN an autopilot that has an origin already (its EKF, or a KNS before a restart)
+    link, notices = make_link(streams=())
+    fc = Fc()
+    assert link.poll(0.0) == [] and link.origin_pending(0.0)   # not heard yet: outputs wait
+    assert not link.origin_pending(3.5)                   # ... at most heartbeat_timeout_s
+    link.on_message(fc.heartbeat(), 0.0)
+    (req,) = decode(link.poll(0.05))
+    assert req.param1 == G.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and link.origin_pending(0.05)
+    # WHEN it answers the request with it
+    link.on_message(fc.ack(req.command, G.MAV_RESULT_ACCEPTED), 0.06)
+    link.on_message(fc._decoded(fc.mav.gps_global_origin_encode(471234567, 87654321, 432100, 0)), 0.07)
+    # THEN it is KNS's origin, and ours is never sent
+    assert link.origin_state == "adopted" and not link.origin_pending(0.07)
+    lat, lon, h = link.adopted_origin
+    assert (math.degrees(lat), math.degrees(lon), h) == pytest.approx((47.1234567, 8.7654321, 432.1))
+    ours = (math.radians(47.2), math.radians(8.8), 500.0)
+    sent = [f.get_type() for t in (0.2, 1.3, 2.4) for f in tick(link, fc, t, ours)]
+    assert "SET_GPS_GLOBAL_ORIGIN" not in sent and link.counters.origin_sent == 0
+    assert notices[-1] == ("info", "KNS: using the autopilot's origin 47.1234567 8.7654321 432.1 m")
+    # and the output frame takes it: a change after outputs went out bumps reset_counter
+    out = MavlinkOutput(OutputConfig())
+    out.origin, out.ever_valid = ours, True
+    assert out.adopt_origin(link.adopted_origin) and out.origin == link.adopted_origin
+    assert out.reset_bumps == 1
+    pinned = MavlinkOutput(OutputConfig(origin=(47.0, 8.0, 400.0)))
+    assert not pinned.adopt_origin(link.adopted_origin)            # a configured origin stays
 
 
 # --- the core's test ratios (what ESTIMATOR_STATUS reports) ---------------------------------

@@ -47,7 +47,7 @@ def test_loopback_config_has_the_emulator_contract_ports():
 def test_minimal_config_defaults():
     cfg = parse_config_text(MINIMAL)
     i = cfg.input("fc")
-    assert i.fused_kinds == ("imu", "gnss", "radar", "doppler") and i.clock_domain == "fc"
+    assert i.fused_kinds == ("imu", "gnss", "radar", "doppler", "attitude") and i.clock_domain == "fc"
     assert cfg.output.odometry_rate_hz == 50.0 and cfg.output.odometry_frame == "LOCAL_FRD"
     assert cfg.output.heartbeat_rate_hz == 1.0 and cfg.output.component_id == 191
     assert cfg.fusion.imu_rate_hz == 100.0
