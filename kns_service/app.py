@@ -68,6 +68,8 @@ HEALTH_TICK_MAX_S = 0.25         # the health task wakes at least this often (mo
 # a UDP receive buffer below this (bytes, as the kernel accounts it: ~0.9 KB per small
 # datagram) cannot hold a 2 s stall of a 1 kHz IMU
 MIN_RCVBUF_BYTES = 3 << 20
+BEHIND_WARN_S = 1.0              # the fusion loop this far behind its inputs is said (s)
+CAUGHT_UP_S = 0.1                # ... and caught up again once back within this (s)
 FUSION_SLICE_S = 0.02            # the fusion loop yields to the event loop after this much
                                  # work (s), so that the sockets keep being drained
 # warm-up without a configured alignment position: (lat rad, lon rad, h m)
@@ -451,6 +453,9 @@ class App:
         self._stop: asyncio.Event | None = None
         self._stop_reason = ""
         self._stalled = False
+        self._progress_s = self.clock()      # monotonic s of the last chunk processed
+        self._lag_s = 0.0                    # how late it was processed, s
+        self._behind = False
 
     def _autopilot_link(self) -> AutopilotLink | None:
         """The autopilot link on the output link, observing that link's messages."""
@@ -687,6 +692,7 @@ class App:
                     rec.input(name, t_rx, data, input_flags(lag_ms, outputs))
                 on_chunk(name, data, t_rx, lag_ms=lag_ms, outputs=outputs, sender=sender)
                 notify.watchdog(t_rx)
+                self._progress_s, self._lag_s = now, lag_ms * 1e-3
                 if now - t_slice > FUSION_SLICE_S:
                     await asyncio.sleep(0)               # let the sockets be read
                     for n, tr in self.transports.items():
@@ -730,7 +736,9 @@ class App:
                                 "keeps the configured one")
             out.origin_hold = self.autopilot.origin_pending(self.clock())
             origin = out.origin if out.ever_valid else None
-            for frame in self.autopilot.poll(self.clock(), origin):
+            # the autopilot's messages are judged on the time the fusion loop has reached
+            # (a lagging daemon's backlog is no autopilot gone quiet)
+            for frame in self.autopilot.poll(self.clock() - self._lag_s, origin):
                 self._send(self.cfg.output_link, frame, self.clock())
             self._autopilot_wake.clear()
             try:
@@ -739,13 +747,29 @@ class App:
                 pass
 
     def _pending_input(self, now_s: float) -> str | None:
-        """A link whose received chunks wait unprocessed longer than the stall limit."""
+        """A link whose received chunks wait while the fusion loop has made no progress for
+        longer than the stall limit (behind but progressing is lag, not a stall)."""
+        if now_s - self._progress_s <= self.cfg.health.watchdog_stall_s:
+            return None
         for name, tr in self.transports.items():
             L = self.pipeline.links[name]
-            waiting = tr.stats.rx_chunks - tr.stats.rx_dropped - L.processed_chunks
-            if waiting > 0 and now_s - L.last_processed_s > self.cfg.health.watchdog_stall_s:
+            if tr.stats.rx_chunks - tr.stats.rx_dropped - L.processed_chunks > 0:
                 return name
         return None
+
+    def _note_lag(self, now_s: float) -> None:
+        """Say when the fusion loop falls behind its inputs, and when it has caught up."""
+        if not self._behind and self._lag_s > BEHIND_WARN_S:
+            self._behind = True
+            text = (f"KNS: fusion {self._lag_s:.1f} s behind its inputs (CPU starved?): "
+                    f"outputs aged, quiet beyond {self.cfg.output.max_age_s:g} s")
+            log.warning("%s", text)
+            self.pipeline.statustext(text, "warning", now_s)
+            self._on_event(now_s, "lag", text)
+        elif self._behind and self._lag_s < CAUGHT_UP_S:
+            self._behind = False
+            log.info("KNS: fusion caught up with its inputs")
+            self._on_event(now_s, "lag", "KNS: fusion caught up with its inputs")
 
     async def _health_loop(self) -> None:
         h = self.cfg.health
@@ -760,6 +784,7 @@ class App:
         while True:
             await asyncio.sleep(min(HEALTH_TICK_MAX_S, h.source_timeout_s / 2))
             now = self.clock()
+            self._note_lag(now)
             stalled = self._pending_input(now)
             if stalled is None:
                 self.notify.watchdog(now)               # the fusion loop keeps up

@@ -50,6 +50,8 @@ def test_a_starved_daemon_lags_and_says_so(tmp_path):
     assert st["aligner"]["timeline_restarts"] == 0 and "restart" not in r.log
     assert st["transports"]["fc"]["rx_dropped_kernel"] == 0 and st["aligner"]["late_dropped"] == 0
     assert st["pipeline"]["stale_chunks"] > 100                 # it did fall behind, and caught up
+    # its own lag is not the autopilot gone quiet, nor a stalled loop for systemd's watchdog
+    assert "autopilot heartbeat lost" not in r.log and "fusion loop stalled" not in r.log
     odo = r.report["scores"]["odometry"]["all"]
     assert odo["pos_h_m"]["n"] > 300
     assert odo["nees_pos_mean"] <= 9.0, odo["nees_pos_mean"]
