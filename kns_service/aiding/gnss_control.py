@@ -145,8 +145,14 @@ class GnssControl:
         else:
             sv = ep.sigma_v_m if ep.sigma_v_m is not None else 2.0 * ep.sigma_h_m
             sigma_pos = np.stack([ep.sigma_h_m, ep.sigma_h_m, sv], -1)
+        # the fix's velocity is tau late: the compensation a_n tau is as good as tau is known
+        sigma_vel = np.full((filt.B, 3), RESET_VEL_SIGMA_MPS)
+        if "tau_gnss" in L:
+            i = L["tau_gnss"].start
+            sigma_tau = np.sqrt(np.maximum(filt.P[:, i, i], 0.0))
+            sigma_vel = np.hypot(sigma_vel, np.abs(a_n) * sigma_tau[:, None])
         filt.reset_position_velocity(ep.lat_rad, ep.lon_rad, ep.h_m, v_now, sigma_pos,
-                                     np.full(3, RESET_VEL_SIGMA_MPS), mask=mask)
+                                     sigma_vel, mask=mask)
         if "psi" in L and (mask & self.heading_pending).any():
             # heading still unknown: keep the filter off it until the alignment in motion
             filt.reset_states("psi", 2, 0.0, mask & self.heading_pending)

@@ -500,6 +500,7 @@ class NavFilter:
             cross_cov = G @ P                     # (Bm, m, n)
             P[:, sl, :] = cross_cov
             P[:, :, sl] = np.swapaxes(cross_cov, -1, -2)
-            P[:, sl, sl] = cross_cov @ G.T + np.eye(m) * np.asarray(sig, float) ** 2
+            sig_b = np.broadcast_to(np.asarray(sig, float), (self.B, m))[mask]   # per realization
+            P[:, sl, sl] = cross_cov @ G.T + np.eye(m) * sig_b[:, None, :] ** 2
             self.P[mask] = P
         self._hist_t[:] = -np.inf

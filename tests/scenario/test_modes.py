@@ -71,5 +71,7 @@ def test_fusion_core_modes_on_a_simulated_flight():
     assert 215 <= t_of[("inertial", "rvs")] <= 217
     assert 250 <= t_of[("rvs", "gnss")] <= 252
     resets_before = core.solution().reset_counter
-    assert resets_before >= 3          # acquisition, heading in motion, GNSS back
+    # acquisition, heading in motion; GNSS back after the outage is fused through the gate,
+    # not reset onto: the Doppler kept the INS consistent meanwhile
+    assert resets_before >= 2
     assert quality[212] < quality[199] < quality[140]     # honest covariance growth
