@@ -27,12 +27,21 @@ class Limits:
     max_doppler_speed_mps: float = 1_000.0
 
 
+# plain loops: these run on every field of every sample (1 kHz of IMU), where a generator
+# under all() costs several times more
 def _finite(*values: float | None) -> bool:
-    return all(v is None or math.isfinite(v) for v in values)
+    isfinite = math.isfinite
+    for v in values:
+        if v is not None and not isfinite(v):
+            return False
+    return True
 
 
 def _within(limit: float, *values: float | None) -> bool:
-    return all(v is None or abs(v) <= limit for v in values)
+    for v in values:
+        if v is not None and not abs(v) <= limit:
+            return False
+    return True
 
 
 def _check_imu(s: ImuSample, lim: Limits) -> Reason | None:

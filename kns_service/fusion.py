@@ -238,8 +238,10 @@ class FusionCore:
             if dt is None or dt <= 0.0:
                 return None
             return np.asarray(s.omega_b_radps) * dt, np.asarray(s.f_b_mps2) * dt, dt
-        integ = self._rates.setdefault(s.source, RateIntegrator())
-        dth, dv = integ.push(np.asarray(s.omega_b_radps), np.asarray(s.f_b_mps2), dt)
+        integ = self._rates.get(s.source)
+        if integ is None:
+            integ = self._rates[s.source] = RateIntegrator()
+        dth, dv = integ.push(s.omega_b_radps, s.f_b_mps2, dt)
         return dth, dv, dt
 
     def _imu_gap(self, gap_s: float) -> bool:

@@ -2,21 +2,46 @@
 
 Quaternions are scalar first, ``q = [w, x, y, z]``; ``q_ab`` and ``C_ab`` project vectors
 from frame b to frame a. Euler angles are ``[roll, pitch, yaw]`` (ZYX).
+
+The functions the filter calls for every realization at every step (skew, quat_mul,
+quat_normalize, quat_to_dcm, rotvec_to_quat) loop over the flattened batch in compiled
+code (numba): on one realization numpy's per-call overhead would be most of their cost.
 """
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+
+def _rows(a, width: int):
+    """``a`` (..., width) as a contiguous (N, width) float array (a view when it can be)."""
+    return np.ascontiguousarray(a, dtype=float).reshape(-1, width)
+
+
+def _broadcast(a, b):
+    """The float arrays ``a``, ``b`` broadcast to one shape (unchanged when they share it)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape == b.shape:
+        return a, b, a.shape
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    return np.broadcast_to(a, shape), np.broadcast_to(b, shape), shape
 
 
 def skew(v):
     """Cross-product matrix [v x], shape (..., 3, 3)."""
     v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape + (3,))
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    out[..., 0, 1], out[..., 0, 2] = -z, y
-    out[..., 1, 0], out[..., 1, 2] = z, -x
-    out[..., 2, 0], out[..., 2, 1] = -y, x
+    out = np.empty(v.shape + (3,))
+    _skew(_rows(v, 3), out.reshape(-1, 3, 3))
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _skew(v, out):
+    for k in range(v.shape[0]):
+        x, y, z = v[k, 0], v[k, 1], v[k, 2]
+        out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = 0.0, -z, y
+        out[k, 1, 0], out[k, 1, 1], out[k, 1, 2] = z, 0.0, -x
+        out[k, 2, 0], out[k, 2, 1], out[k, 2, 2] = -y, x, 0.0
 
 
 def cross(a, b):
@@ -35,16 +60,21 @@ def matvec(C, v):
 
 def quat_mul(p, q):
     """Hamilton product p * q; ``q_ac = quat_mul(q_ab, q_bc)``."""
-    p = np.asarray(p, dtype=float)
-    q = np.asarray(q, dtype=float)
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0] = pw * qw - px * qx - py * qy - pz * qz
-    out[..., 1] = pw * qx + px * qw + py * qz - pz * qy
-    out[..., 2] = pw * qy - px * qz + py * qw + pz * qx
-    out[..., 3] = pw * qz + px * qy - py * qx + pz * qw
+    p, q, shape = _broadcast(p, q)
+    out = np.empty(shape)
+    _quat_mul(_rows(p, 4), _rows(q, 4), out.reshape(-1, 4))
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _quat_mul(p, q, out):
+    for k in range(p.shape[0]):
+        pw, px, py, pz = p[k, 0], p[k, 1], p[k, 2], p[k, 3]
+        qw, qx, qy, qz = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
+        out[k, 0] = pw * qw - px * qx - py * qy - pz * qz
+        out[k, 1] = pw * qx + px * qw + py * qz - pz * qy
+        out[k, 2] = pw * qy - px * qz + py * qw + pz * qx
+        out[k, 3] = pw * qz + px * qy - py * qx + pz * qw
 
 
 def quat_conj(q):
@@ -57,25 +87,42 @@ def quat_conj(q):
 def quat_normalize(q):
     """Unit quaternion with non-negative scalar part."""
     q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0.0, -q, q)
+    out = np.empty(q.shape)
+    _quat_normalize(_rows(q, 4), out.reshape(-1, 4))
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _quat_normalize(q, out):
+    for k in range(q.shape[0]):
+        n = np.sqrt(q[k, 0] * q[k, 0] + q[k, 1] * q[k, 1] + q[k, 2] * q[k, 2]
+                    + q[k, 3] * q[k, 3])
+        sign = -1.0 if q[k, 0] / n < 0.0 else 1.0
+        for i in range(4):
+            out[k, i] = sign * (q[k, i] / n)
 
 
 def quat_to_dcm(q):
     """DCM C_ab of a unit quaternion q_ab."""
     q = np.asarray(q, dtype=float)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     out = np.empty(q.shape[:-1] + (3, 3))
-    out[..., 0, 0] = w * w + x * x - y * y - z * z
-    out[..., 0, 1] = 2.0 * (x * y - w * z)
-    out[..., 0, 2] = 2.0 * (x * z + w * y)
-    out[..., 1, 0] = 2.0 * (x * y + w * z)
-    out[..., 1, 1] = w * w - x * x + y * y - z * z
-    out[..., 1, 2] = 2.0 * (y * z - w * x)
-    out[..., 2, 0] = 2.0 * (x * z - w * y)
-    out[..., 2, 1] = 2.0 * (y * z + w * x)
-    out[..., 2, 2] = w * w - x * x - y * y + z * z
+    _quat_to_dcm(_rows(q, 4), out.reshape(-1, 3, 3))
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _quat_to_dcm(q, out):
+    for k in range(q.shape[0]):
+        w, x, y, z = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
+        out[k, 0, 0] = w * w + x * x - y * y - z * z
+        out[k, 0, 1] = 2.0 * (x * y - w * z)
+        out[k, 0, 2] = 2.0 * (x * z + w * y)
+        out[k, 1, 0] = 2.0 * (x * y + w * z)
+        out[k, 1, 1] = w * w - x * x + y * y - z * z
+        out[k, 1, 2] = 2.0 * (y * z - w * x)
+        out[k, 2, 0] = 2.0 * (x * z - w * y)
+        out[k, 2, 1] = 2.0 * (y * z + w * x)
+        out[k, 2, 2] = w * w - x * x - y * y + z * z
 
 
 def dcm_to_quat(C):
@@ -159,16 +206,22 @@ def quat_to_euler(q):
 def rotvec_to_quat(phi):
     """Quaternion of the rotation vector phi (rad); series expansion near zero."""
     phi = np.asarray(phi, dtype=float)
-    a2 = np.sum(phi * phi, axis=-1)
-    a = np.sqrt(a2)
-    small = a2 < 1e-8
-    safe = np.where(small, 1.0, a)
-    c = np.where(small, 1.0 - a2 / 8.0, np.cos(safe / 2.0))
-    s = np.where(small, 0.5 - a2 / 48.0, np.sin(safe / 2.0) / safe)  # sin(a/2)/a
     out = np.empty(phi.shape[:-1] + (4,))
-    out[..., 0] = c
-    out[..., 1:] = s[..., None] * phi
+    _rotvec_to_quat(_rows(phi, 3), out.reshape(-1, 4))
     return out
+
+
+@njit(cache=True, error_model="numpy")
+def _rotvec_to_quat(phi, out):
+    for k in range(phi.shape[0]):
+        x, y, z = phi[k, 0], phi[k, 1], phi[k, 2]
+        a2 = x * x + y * y + z * z
+        if a2 < 1e-8:
+            c, s = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0             # s = sin(a/2) / a
+        else:
+            a = np.sqrt(a2)
+            c, s = np.cos(a / 2.0), np.sin(a / 2.0) / a
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = c, s * x, s * y, s * z
 
 
 def quat_to_rotvec(q):

@@ -14,13 +14,14 @@ are random constants.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ..configschema import param
 from . import earth
-from .attitude import skew
 from .state_layout import StateLayout
 
 
@@ -73,75 +74,125 @@ class ErrorModelConfig:
     k_rvs_psd_ps: float = param(1e-12, min=0.0, unit="1/s")
 
 
-def _omega_en_dv(lat_rad, h_m):
-    """M = d(omega_en_n)/d(v_n), shape (B, 3, 3)."""
-    r_n, r_e = earth.radii_m(lat_rad)
-    M = np.zeros(np.shape(lat_rad) + (3, 3))
-    M[..., 0, 1] = 1.0 / (r_e + h_m)
-    M[..., 1, 0] = -1.0 / (r_n + h_m)
-    M[..., 2, 1] = -np.tan(lat_rad) / (r_e + h_m)
-    return M
+# the INS blocks in the order of the start indices handed to the F kernel
+_F_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "mg")
 
 
 def continuous_F(layout: StateLayout, cfg: ErrorModelConfig, C_nb, f_b, omega_ib_b,
                  lat_rad, h_m, v_n):
     """F of the INS blocks, (B, n_ins, n_ins), at the current solution; f_b (m/s^2) and
     omega_ib_b (rad/s) are the compensated sensor outputs averaged over the propagation
-    interval. The other blocks have the constant transition of :func:`static_transition`."""
-    B = C_nb.shape[0]
+    interval. The other blocks have the constant transition of :func:`static_transition`.
+    The blocks (the module docstring's equations) are filled by a compiled loop over the
+    realizations, so one realization and a batch share one code path."""
+    B = np.shape(C_nb)[0]
     F = np.zeros((B, layout.n_ins, layout.n_ins))
-    f_n = np.einsum("bij,bj->bi", C_nb, f_b)
-    Ff = skew(f_n)
-    if "dv_h" in layout:                                     # the paper's reduced filter
-        F[:, layout["dv_h"], layout["psi"]] = Ff[:, :2, :]
-    else:
-        w_ie = earth.omega_ie_n(lat_rad)
-        w_en = earth.omega_en_n(lat_rad, h_m, v_n)
-        M = _omega_en_dv(lat_rad, h_m)
-        dv, psi = layout["dv"], layout["psi"]
-        F[:, dv, psi] = Ff
-        F[:, dv, dv] = -skew(2.0 * w_ie + w_en) + skew(v_n) @ M
-        F[:, psi, psi] = -skew(w_ie + w_en)
-        F[:, psi, dv] = M
-        if "dr" in layout:
-            dr = layout["dr"]
-            F[:, dr, dv] = np.eye(3)
-            g = earth.gravity_mps2(lat_rad, h_m)
-            r = np.sqrt(np.prod(earth.radii_m(lat_rad), axis=0)) + h_m
-            idx = np.arange(3)
-            F[:, dv.start + idx, dr.start + idx] = (np.array([-1.0, -1.0, 2.0])
-                                                    * (g / r)[:, None])
-        if "ba" in layout:
-            F[:, dv, layout["ba"]] = C_nb
-            if cfg.accel_bias_drift_sigma_mps2 is None:
-                F[:, layout["ba"], layout["ba"]] = -np.eye(3) / cfg.accel_bias_tau_s
-        if "bg" in layout:
-            F[:, psi, layout["bg"]] = -C_nb
-            if cfg.gyro_bias_drift_sigma_radps is None:
-                F[:, layout["bg"], layout["bg"]] = -np.eye(3) / cfg.gyro_bias_tau_s
-        if "sa" in layout:
-            F[:, dv, layout["sa"]] = C_nb * f_b[:, None, :]
-        if "sg" in layout:
-            F[:, psi, layout["sg"]] = -C_nb * omega_ib_b[:, None, :]
-        if "mg" in layout:
-            F[:, psi, layout["mg"]] = -C_nb @ misalignment_rate_jacobian(omega_ib_b)
+    decay_ba = 0.0 if cfg.accel_bias_drift_sigma_mps2 is not None else 1.0 / cfg.accel_bias_tau_s
+    decay_bg = 0.0 if cfg.gyro_bias_drift_sigma_radps is not None else 1.0 / cfg.gyro_bias_tau_s
+    _fill_F(F, _batch(C_nb, (B, 3, 3)), _batch(f_b, (B, 3)), _batch(omega_ib_b, (B, 3)),
+            _batch(lat_rad, (B,)), _batch(h_m, (B,)), _batch(v_n, (B, 3)),
+            _block_starts(layout.blocks), decay_ba, decay_bg)
     return F
 
 
-def misalignment_rate_jacobian(omega_b):
-    """d(N omega)/d(N_xy, N_xz, N_yx, N_yz, N_zx, N_zy), (B, 3, 6), for the off-diagonal
-    sensing-matrix elements N and the body rate omega_b (B, 3)."""
-    J = np.zeros(omega_b.shape[:-1] + (3, 6))
-    wx, wy, wz = omega_b[..., 0], omega_b[..., 1], omega_b[..., 2]
-    J[..., 0, 0], J[..., 0, 1] = wy, wz
-    J[..., 1, 2], J[..., 1, 3] = wx, wz
-    J[..., 2, 4], J[..., 2, 5] = wx, wy
-    return J
+def _batch(a, shape):
+    """``a`` as a contiguous float array of ``shape`` (broadcast only when it differs)."""
+    a = np.asarray(a, dtype=float)
+    return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
+
+
+@functools.lru_cache(maxsize=16)
+def _block_starts(blocks: tuple[str, ...]) -> np.ndarray:
+    """First state of each block of ``_F_BLOCKS`` in the layout of ``blocks`` (-1: absent)."""
+    layout = StateLayout(blocks)
+    return np.array([layout[b].start if b in layout else -1 for b in _F_BLOCKS])
+
+
+@njit(cache=True, error_model="numpy")
+def _fill_F(F, C_nb, f_b, w_b, lat, h, v, starts, decay_ba, decay_bg):
+    """The non-zero blocks of F (zeroed, (B, n_ins, n_ins)) per realization; ``starts``:
+    first state of each block of ``_F_BLOCKS`` (-1: absent); ``decay_*``: 1 / tau of a
+    bias modelled as one Markov process, 0 for a constant one under a drift."""
+    dr, dv, dv_h, psi, bg, ba, sg, sa, mg = (starts[0], starts[1], starts[2], starts[3],
+                                             starts[4], starts[5], starts[6], starts[7],
+                                             starts[8])
+    w_e = earth.OMEGA_IE_RADPS
+    for b in range(F.shape[0]):
+        C = C_nb[b]
+        f_n0 = C[0, 0] * f_b[b, 0] + C[0, 1] * f_b[b, 1] + C[0, 2] * f_b[b, 2]
+        f_n1 = C[1, 0] * f_b[b, 0] + C[1, 1] * f_b[b, 1] + C[1, 2] * f_b[b, 2]
+        f_n2 = C[2, 0] * f_b[b, 0] + C[2, 1] * f_b[b, 1] + C[2, 2] * f_b[b, 2]
+        if dv_h >= 0:                                      # the paper's reduced filter
+            _put_skew(F, b, dv_h, psi, f_n0, f_n1, f_n2, 1.0, 2)
+            continue
+        r_n, r_e = earth.radii_scalar_m(lat[b])
+        re_h, rn_h = r_e + h[b], r_n + h[b]
+        v0, v1, v2 = v[b, 0], v[b, 1], v[b, 2]
+        tan_l = np.tan(lat[b])
+        wie0, wie2 = w_e * np.cos(lat[b]), -w_e * np.sin(lat[b])
+        wen0, wen1, wen2 = v1 / re_h, -v0 / rn_h, -v1 * tan_l / re_h
+        # M = d(omega_en_n)/d(v_n): M01, M10, M21 the only non-zero elements
+        m01, m10, m21 = 1.0 / re_h, -1.0 / rn_h, -tan_l / re_h
+        _put_skew(F, b, dv, psi, f_n0, f_n1, f_n2, 1.0, 3)
+        # dv, dv: -[(2 w_ie + w_en) x] + [v x] M
+        _put_skew(F, b, dv, dv, 2.0 * wie0 + wen0, wen1, 2.0 * wie2 + wen2, -1.0, 3)
+        F[b, dv + 0, dv + 0] += -v2 * m10
+        F[b, dv + 0, dv + 1] += v1 * m21
+        F[b, dv + 1, dv + 1] += v2 * m01 - v0 * m21
+        F[b, dv + 2, dv + 0] += v0 * m10
+        F[b, dv + 2, dv + 1] += -v1 * m01
+        _put_skew(F, b, psi, psi, wie0 + wen0, wen1, wie2 + wen2, -1.0, 3)
+        F[b, psi + 0, dv + 1] = m01
+        F[b, psi + 1, dv + 0] = m10
+        F[b, psi + 2, dv + 1] = m21
+        if dr >= 0:
+            g_r = earth.gravity_scalar_mps2(lat[b], h[b]) / (np.sqrt(r_n * r_e) + h[b])
+            for i in range(3):
+                F[b, dr + i, dv + i] = 1.0
+            F[b, dv + 0, dr + 0] = -g_r
+            F[b, dv + 1, dr + 1] = -g_r
+            F[b, dv + 2, dr + 2] = 2.0 * g_r
+        for i in range(3):
+            for j in range(3):
+                if ba >= 0:
+                    F[b, dv + i, ba + j] = C[i, j]
+                if bg >= 0:
+                    F[b, psi + i, bg + j] = -C[i, j]
+                if sa >= 0:
+                    F[b, dv + i, sa + j] = C[i, j] * f_b[b, j]
+                if sg >= 0:
+                    F[b, psi + i, sg + j] = -C[i, j] * w_b[b, j]
+            if ba >= 0 and decay_ba > 0.0:
+                F[b, ba + i, ba + i] = -decay_ba
+            if bg >= 0 and decay_bg > 0.0:
+                F[b, bg + i, bg + i] = -decay_bg
+            if mg >= 0:
+                # -C_nb d(N w)/d(N_xy, N_xz, N_yx, N_yz, N_zx, N_zy) for the off-diagonal
+                # sensing-matrix elements N (misalignment_matrix) and the body rate w
+                wx, wy, wz = w_b[b, 0], w_b[b, 1], w_b[b, 2]
+                F[b, psi + i, mg + 0] = -C[i, 0] * wy
+                F[b, psi + i, mg + 1] = -C[i, 0] * wz
+                F[b, psi + i, mg + 2] = -C[i, 1] * wx
+                F[b, psi + i, mg + 3] = -C[i, 1] * wz
+                F[b, psi + i, mg + 4] = -C[i, 2] * wx
+                F[b, psi + i, mg + 5] = -C[i, 2] * wy
+
+
+@njit(cache=True, error_model="numpy")
+def _put_skew(F, b, row, col, x, y, z, sign, rows):
+    """F[b, row:row+rows, col:col+3] += sign * [(x, y, z) x] (its first ``rows`` rows)."""
+    F[b, row + 0, col + 1] += -sign * z
+    F[b, row + 0, col + 2] += sign * y
+    F[b, row + 1, col + 0] += sign * z
+    F[b, row + 1, col + 2] += -sign * x
+    if rows > 2:
+        F[b, row + 2, col + 0] += -sign * y
+        F[b, row + 2, col + 1] += sign * x
 
 
 def misalignment_matrix(m6):
-    """The off-diagonal matrix N (B, 3, 3) of the six elements (B, 6) in the order of
-    :func:`misalignment_rate_jacobian`."""
+    """The off-diagonal matrix N (B, 3, 3) of the six elements (B, 6) in the order
+    (xy, xz, yx, yz, zx, zy) of the state block ``mg``."""
     N = np.zeros(m6.shape[:-1] + (3, 3))
     N[..., 0, 1], N[..., 0, 2], N[..., 1, 0] = m6[..., 0], m6[..., 1], m6[..., 2]
     N[..., 1, 2], N[..., 2, 0], N[..., 2, 1] = m6[..., 3], m6[..., 4], m6[..., 5]

@@ -8,9 +8,11 @@ clock; time is the IMU timeline handed in.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..aiding.drag import DragConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
@@ -21,7 +23,7 @@ from .consistency import NisMonitor
 from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
-from .kalman import chi2_gate, discretize, guard_covariance, predict_blocks, update
+from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
 
@@ -30,6 +32,7 @@ HISTORY_ATTITUDE_CORRECTION_RAD = 1e-3
 # centred: a one-sample difference carries the accelerometer's noise (for a vibrating
 # MEMS IMU ~1 m/s^2 at 50 Hz), which the latency state would take for acceleration
 ACCEL_BASELINE_S = 0.2
+_ACCEL_BASELINE_OFFSETS_S = np.array([0.0, -0.5 * ACCEL_BASELINE_S, 0.5 * ACCEL_BASELINE_S])[:, None]
 PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
 FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
 PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
@@ -154,7 +157,8 @@ class NavFilter:
         # what the GNSS latency is reset to at an in-motion heading alignment (value s,
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
-        self._feedback_idx = self.layout.feedback_indices()
+        self._feedback_idx = np.array(self.layout.feedback_indices(), dtype=np.int64)
+        self._block_indices: dict[tuple, list[int]] = {}      # blocks -> their states
         self._gyro_N = None               # estimated gyro misalignment matrix, once learnt
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
         self._static_phi = {}                 # interval -> constant transition
@@ -168,6 +172,9 @@ class NavFilter:
         self._hist_q = np.zeros((n_hist, B, 4))    # q_nb
         self._hist_t = np.full(n_hist, -np.inf)
         self._hist_i = 0
+        self._hist_order_at = -1          # _hist_i at which _hist_order was found
+        self._hist_order = None
+        self._batch_index = np.arange(B)
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
         # latest innovation test ratio per update name: (NIS / gate threshold (B,), t_s)
         self.test_ratios: dict[str, tuple[np.ndarray, float]] = {}
@@ -217,10 +224,11 @@ class NavFilter:
         C_nb = quat_to_dcm(s.q_nb)
         F = continuous_F(self.layout, self.cfg.model, C_nb, f_b, w_b,
                          s.lat_rad, s.h_m, s.v_n_mps)
-        Phi, _ = discretize(F, self.q_psd[: self.layout.n_ins], T)
+        Phi = transition(F, T)
         q = self.q_psd
         if "psi" in self.layout:
-            q = np.broadcast_to(q, (self.B, self.layout.n)).copy()
+            q = np.empty((self.B, self.layout.n))
+            q[:] = self.q_psd
             q[:, self.layout["psi"]] += rate_attitude_psd(self.layout, self.cfg.model, C_nb, w_b)
         return Phi, q
 
@@ -303,12 +311,15 @@ class NavFilter:
         if hist is None:                                      # just reset: the present only
             s, zero = self.ins.state, np.zeros((self.B, 3))
             return (s.v_n_mps, zero, zero, s.q_nb) if with_attitude else (s.v_n_mps, zero, zero)
-        at, t = self._interpolator(hist, t_s)
-        at_lo, t_lo = self._interpolator(hist, t - 0.5 * ACCEL_BASELINE_S)
-        at_hi, t_hi = self._interpolator(hist, t + 0.5 * ACCEL_BASELINE_S)
-        a = (at_hi(self._hist_v) - at_lo(self._hist_v)) / (t_hi - t_lo)[:, None]
-        out = (at(self._hist_v), a, at(self._hist_f))
-        return out + (quat_normalize(at(self._hist_q)),) if with_attitude else out
+        ht = hist[1]
+        # the time (clipped to the history) and the ends of the acceleration's baseline
+        # around it (clipped again), found at once: (3, B)
+        t = np.minimum(np.maximum(np.asarray(t_s, dtype=float), ht[0]), ht[-1])
+        at, tq = self._interpolator(hist, t + _ACCEL_BASELINE_OFFSETS_S)
+        v = at(self._hist_v)
+        a = (v[2] - v[1]) / (tq[2] - tq[1])[:, None]
+        out = (v[0], a, at(self._hist_f)[0])
+        return out + (quat_normalize(at(self._hist_q)[0]),) if with_attitude else out
 
     def position_at(self, t_s):
         """INS (lat_rad, lon_rad, h_m) at times t_s (B,), from the IMU-rate history."""
@@ -321,22 +332,40 @@ class NavFilter:
 
     def _history(self):
         """(ring indices in time order, their times) of the history buffers, or None
-        while fewer than two entries are held (just reset)."""
-        n = len(self._hist_t)
-        order = (np.arange(n) + self._hist_i) % n            # oldest first
-        ring = order[np.isfinite(self._hist_t[order])]
-        return (ring, self._hist_t[ring]) if len(ring) >= 2 else None
+        while fewer than two entries are held (just reset); found once per entry."""
+        if self._hist_order_at != self._hist_i:
+            n = len(self._hist_t)
+            order = (np.arange(n) + self._hist_i) % n            # oldest first
+            ring = order[np.isfinite(self._hist_t[order])]
+            self._hist_order = (ring, self._hist_t[ring]) if len(ring) >= 2 else None
+            self._hist_order_at = self._hist_i
+        return self._hist_order
+
+    def _forget_history(self) -> None:
+        """Empty the history (after a reset of the solution)."""
+        self._hist_t[:] = -np.inf
+        self._hist_order_at = -1
 
     def _interpolator(self, hist, t_s):
         """(interpolate, t): ``interpolate(buffer)`` gives the buffer's value at times t_s
-        (B,), clipped to the history as ``t``, from the two bracketing entries of each
+        (..., B), clipped to the history as ``t``, from the two bracketing entries of each
         realization (found once for every buffer)."""
         ring, ht = hist
-        t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
-        j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
-        w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
-        i0, i1, b = ring[j], ring[j + 1], np.arange(self.B)
-        return (lambda h: h[i0, b] * (1 - w) + h[i1, b] * w), t
+        t = np.asarray(t_s, dtype=float)
+        if t.shape[-1:] != (self.B,):
+            t = np.broadcast_to(t, np.broadcast_shapes(t.shape, (self.B,)))
+        shape = t.shape
+        t_clipped, w = np.empty(shape), np.empty(shape)
+        i0, i1 = np.empty(shape, np.int64), np.empty(shape, np.int64)
+        _bracket(ht, ring, np.ascontiguousarray(t).reshape(-1), t_clipped.reshape(-1),
+                 i0.reshape(-1), i1.reshape(-1), w.reshape(-1))
+
+        def interpolate(buf):
+            out = np.empty(shape + buf.shape[2:])
+            _lerp(buf, i0.reshape(-1), i1.reshape(-1), w.reshape(-1),
+                  out.reshape(-1, buf.shape[2]))
+            return out
+        return interpolate, t_clipped
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True,
@@ -346,14 +375,15 @@ class NavFilter:
         self.propagate_covariance()
         innov = innov - np.einsum("bij,bj->bi", H, self.x)
         thr = chi2_gate(innov.shape[1], self.cfg.gate_probability) if gate else None
-        idx = [i for b in frozen if b in self.layout
-               for i in range(self.layout[b].start, self.layout[b].stop)]
-        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask, idx)
+        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask,
+                                          self._state_indices(tuple(frozen)))
         self.P = guard_covariance(self.P)
         considered = np.ones(self.B, bool) if mask is None else mask
         rejected = considered & ~acc
         self.counters["gate_rejected"] += rejected
-        per_source = self.counters.setdefault(f"{name}_rejected", np.zeros(self.B, int))
+        per_source = self.counters.get(f"{name}_rejected")
+        if per_source is None:
+            per_source = self.counters[f"{name}_rejected"] = np.zeros(self.B, int)
         per_source += rejected
         self.counters["updates"] += acc
         self._test_ratio(name, nis, innov.shape[1], thr, considered)
@@ -361,12 +391,22 @@ class NavFilter:
         self.feedback()
         return UpdateStatus(name, innov, nis, acc, rejected)
 
+    def _state_indices(self, blocks) -> list[int]:
+        """Indices of the states of those ``blocks`` that the layout has."""
+        idx = self._block_indices.get(blocks)
+        if idx is None:
+            L = self.layout
+            idx = self._block_indices[blocks] = [i for b in blocks if b in L
+                                                 for i in range(L[b].start, L[b].stop)]
+        return idx
+
     def _test_ratio(self, name, nis, dof, thr, considered) -> None:
         """Keep NIS / gate threshold of the realizations ``considered`` (> 1: rejected);
         with the gate off, against the threshold of ``REFERENCE_GATE_PROBABILITY``."""
-        if thr is None or not np.isfinite(thr):
+        if thr is None or not math.isfinite(thr):
             thr = chi2_gate(dof, REFERENCE_GATE_PROBABILITY)          # cached
-        old = self.test_ratios.get(name, (np.full(self.B, np.nan), 0.0))[0]
+        old = self.test_ratios.get(name)
+        old = np.full(self.B, np.nan) if old is None else old[0]
         self.test_ratios[name] = (np.where(considered, nis / thr, old), self.t_s)
 
     def feedback(self) -> None:
@@ -380,7 +420,7 @@ class NavFilter:
             s.lat_rad = s.lat_rad - d_lat
             s.lon_rad = s.lon_rad - d_lon
             s.h_m = s.h_m + dr[:, 2]
-            self._hist_p -= np.stack([d_lat, d_lon, -dr[:, 2]], axis=-1)[None]
+            self._hist_p -= np.array([d_lat, d_lon, -dr[:, 2]]).T[None]
         dv = np.zeros((self.B, 3))
         if "dv" in L:
             dv = x[:, L["dv"]]
@@ -503,4 +543,32 @@ class NavFilter:
             sig_b = np.broadcast_to(np.asarray(sig, float), (self.B, m))[mask]   # per realization
             P[:, sl, sl] = cross_cov @ G.T + np.eye(m) * sig_b[:, None, :] ** 2
             self.P[mask] = P
-        self._hist_t[:] = -np.inf
+        self._forget_history()
+
+
+@njit(cache=True, error_model="numpy")
+def _bracket(ht, ring, t, t_clipped, i0, i1, w):
+    """For each time t (flattened (..., B)): t clipped to the history's times ht (oldest
+    first), the ring indices i0, i1 of the entries bracketing it and the weight w of i1."""
+    n = ht.shape[0]
+    for k in range(t.shape[0]):
+        tk = t[k]                  # clipped as np.clip does: a NaN stays NaN
+        if tk < ht[0]:
+            tk = ht[0]
+        elif tk > ht[n - 1]:
+            tk = ht[n - 1]
+        j = min(max(np.searchsorted(ht, tk) - 1, 0), n - 2)
+        t_clipped[k] = tk
+        w[k] = (tk - ht[j]) / (ht[j + 1] - ht[j])
+        i0[k], i1[k] = ring[j], ring[j + 1]
+
+
+@njit(cache=True, error_model="numpy")
+def _lerp(buf, i0, i1, w, out):
+    """out[k] = buf[i0[k], b] (1 - w[k]) + buf[i1[k], b] w[k] for the history buffer buf
+    (n, B, m), b = k mod B the realization of flattened time k."""
+    B = buf.shape[1]
+    for k in range(i0.shape[0]):
+        b = k % B
+        for c in range(buf.shape[2]):
+            out[k, c] = buf[i0[k], b, c] * (1.0 - w[k]) + buf[i1[k], b, c] * w[k]

@@ -5,21 +5,27 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from numba import njit
 from scipy.special import chdtri   # chi-square inverse survival (scipy.stats costs 1 s to import)
 
 
-def discretize(F, q_psd, dt_s):
-    """Transition Phi = I + F dt + (F dt)^2 / 2 from the continuous F (B, n, n), and the
-    process noise Qd = Qc dt (n, n) of a diagonal noise PSD given as its diagonal
-    ``q_psd`` (n,). The neglected Van Loan terms (F Qc + Qc F^T) dt^2 / 2 are below
-    1e-3 of Qd for propagation intervals of 0.1 s and less."""
+def transition(F, dt_s):
+    """Transition Phi = I + F dt + (F dt)^2 / 2 from the continuous F (B, n, n)."""
     n = F.shape[-1]
     Fdt = F * dt_s
     Phi = Fdt @ Fdt
     Phi *= 0.5
     Phi += Fdt
     Phi += np.eye(n)
-    return Phi, np.diag(q_psd * dt_s)
+    return Phi
+
+
+def discretize(F, q_psd, dt_s):
+    """:func:`transition` of the continuous F (B, n, n), and the process noise Qd = Qc dt
+    (n, n) of a diagonal noise PSD given as its diagonal ``q_psd`` (n,). The neglected Van
+    Loan terms (F Qc + Qc F^T) dt^2 / 2 are below 1e-3 of Qd for propagation intervals of
+    0.1 s and less."""
+    return transition(F, dt_s), np.diag(q_psd * dt_s)
 
 
 def predict(x, P, Phi, Qd):
@@ -77,7 +83,7 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     PHt = P @ Ht
     S = H @ PHt + R
     S = symmetrize(S)
-    Sinv = np.linalg.inv(S)
+    Sinv = inverse(S)
     nis = np.einsum("bi,bij,bj->b", innov, Sinv, innov)
     accepted = np.isfinite(nis)
     if mask is not None:
@@ -94,17 +100,62 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     KPH = K @ np.swapaxes(PHt, -1, -2)
     P_new = P - KPH - np.swapaxes(KPH, -1, -2) + (K @ S) @ np.swapaxes(K, -1, -2)
     x_new = x + np.einsum("bij,bj->bi", K, innov)
+    if accepted.all():                      # every realization updated (one always is)
+        return x_new, symmetrize(P_new), nis, accepted
     acc = accepted[:, None]
     x = np.where(acc, x_new, x)
     P = np.where(acc[:, :, None], symmetrize(P_new), P)
     return x, P, nis, accepted
 
 
+def inverse(S):
+    """Inverse of the (B, m, m) innovation covariances: by cofactors for m <= 3 (a compiled
+    loop; LAPACK's per-call overhead is most of the cost there), by LAPACK beyond. A
+    singular S gives non-finite elements (its NIS is then not finite: not accepted)."""
+    if S.shape[-1] > 3:
+        return np.linalg.inv(S)
+    out = np.empty(S.shape)
+    _inverse_small(np.ascontiguousarray(S, dtype=float), out)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _inverse_small(S, out):
+    m = S.shape[-1]
+    for b in range(S.shape[0]):
+        A = S[b]
+        if m == 1:
+            out[b, 0, 0] = 1.0 / A[0, 0]
+        elif m == 2:
+            inv_det = 1.0 / (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])
+            out[b, 0, 0] = A[1, 1] * inv_det
+            out[b, 0, 1] = -A[0, 1] * inv_det
+            out[b, 1, 0] = -A[1, 0] * inv_det
+            out[b, 1, 1] = A[0, 0] * inv_det
+        else:
+            c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+            c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+            c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+            inv_det = 1.0 / (A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02)
+            out[b, 0, 0] = c00 * inv_det
+            out[b, 1, 0] = c01 * inv_det
+            out[b, 2, 0] = c02 * inv_det
+            out[b, 0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv_det
+            out[b, 1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv_det
+            out[b, 2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv_det
+            out[b, 0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv_det
+            out[b, 1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv_det
+            out[b, 2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv_det
+
+
 def guard_covariance(P, rel_floor=1e-9):
     """Realizations of a symmetric P with a non-positive or non-finite diagonal get their
     eigenvalues lifted to ``rel_floor`` times the largest one (in place)."""
     d = np.diagonal(P, axis1=-2, axis2=-1)
-    bad = (d <= 0).any(axis=-1) | ~np.isfinite(d).all(axis=-1)
+    ok = (d > 0.0) & (d < np.inf)                  # positive and finite (NaN is neither)
+    if ok.all():
+        return P
+    bad = ~ok.all(axis=-1)
     if bad.any():
         w, V = np.linalg.eigh(np.nan_to_num(P[bad]))
         floor = rel_floor * np.maximum(w.max(axis=-1, keepdims=True), 1e-30)

@@ -185,13 +185,14 @@ class Strapdown:
         ``dtheta_b_rad`` (rad) and ``dv_b_mps`` (m/s) in the body frame."""
         s, shp = self.state, self._shape
         B = self._prev_dth.shape[0]
+        # the new state in new arrays: whoever holds the previous one keeps it unchanged
         lat = np.array(s.lat_rad, dtype=float).reshape(B)
         lon = np.array(s.lon_rad, dtype=float).reshape(B)
         h = np.array(s.h_m, dtype=float).reshape(B)
         v = np.array(s.v_n_mps, dtype=float).reshape(B, 3)
         q = np.array(s.q_nb, dtype=float).reshape(B, 4)
-        dth = np.ascontiguousarray(np.broadcast_to(dtheta_b_rad, shp + (3,)), float).reshape(B, 3)
-        dv = np.ascontiguousarray(np.broadcast_to(dv_b_mps, shp + (3,)), float).reshape(B, 3)
+        dth = _per_realization(dtheta_b_rad, shp, B)
+        dv = _per_realization(dv_b_mps, shp, B)
         dv_sf = np.empty((B, 3))
         _mechanize(lat, lon, h, v, q, dth, dv, float(dt_s), self._prev_dth, self._prev_dv,
                    self._prev_dpos, self._prev_dvn, self._has_prev, self.coning,
@@ -201,6 +202,15 @@ class Strapdown:
         self.state = NavState(lat.reshape(shp), lon.reshape(shp), h.reshape(shp),
                               v.reshape(shp + (3,)), q.reshape(shp + (4,)))
         return self.state
+
+
+def _per_realization(vec, shape, B):
+    """A 3-vector, or one per realization of the batch ``shape``, as a contiguous (B, 3)
+    float array (no copy when it is one already)."""
+    a = np.asarray(vec, dtype=float)
+    if a.shape != shape + (3,):
+        a = np.broadcast_to(a, shape + (3,))
+    return np.ascontiguousarray(a).reshape(B, 3)
 
 
 def body_rotation_vector(dtheta_b_rad, dtheta_prev_b_rad=None):
@@ -215,11 +225,15 @@ def body_rotation_vector(dtheta_b_rad, dtheta_prev_b_rad=None):
 def increments_from_rates(omega_b_radps, f_b_mps2, dt_s, omega_prev=None, f_prev=None):
     """Delta-angle (rad) and delta-velocity (m/s) over one interval from rate samples:
     trapezoidal when the previous sample is given, rectangular (sample-and-hold) otherwise."""
-    omega = np.asarray(omega_b_radps, dtype=float)
-    f = np.asarray(f_b_mps2, dtype=float)
-    if omega_prev is None:
-        return omega * dt_s, f * dt_s
-    return 0.5 * (omega + omega_prev) * dt_s, 0.5 * (f + f_prev) * dt_s
+    prev = None if omega_prev is None else np.array((omega_prev, f_prev), dtype=float)
+    inc = _increments(np.array((omega_b_radps, f_b_mps2), dtype=float), prev, dt_s)
+    return inc[0], inc[1]
+
+
+def _increments(rates, prev, dt_s):
+    """Increments over ``dt_s`` of the stacked rates (omega rad/s, f m/s^2), (2, ..., 3):
+    trapezoidal with the previous rates ``prev``, rectangular without."""
+    return rates * dt_s if prev is None else (rates + prev) * (0.5 * dt_s)
 
 
 class RateIntegrator:
@@ -227,15 +241,14 @@ class RateIntegrator:
 
     def __init__(self, trapezoidal: bool = True):
         self.trapezoidal = trapezoidal
-        self._prev = None
+        self._prev = None             # the previous sample's (omega, f), (2, 3)
 
     def reset(self) -> None:
         self._prev = None
 
     def push(self, omega_b_radps, f_b_mps2, dt_s):
         """Increments (dtheta_b_rad, dv_b_mps) over the interval ending at this sample."""
-        prev = self._prev if self.trapezoidal else None
-        out = increments_from_rates(omega_b_radps, f_b_mps2, dt_s,
-                                    *(prev if prev is not None else (None, None)))
-        self._prev = (np.asarray(omega_b_radps, float), np.asarray(f_b_mps2, float))
-        return out
+        rates = np.array((omega_b_radps, f_b_mps2), dtype=float)
+        prev, self._prev = self._prev, rates
+        inc = _increments(rates, prev if self.trapezoidal else None, dt_s)
+        return inc[0], inc[1]

@@ -104,3 +104,33 @@ def test_normalisation():
     C2 = att.orthonormalize_dcm(C)
     assert np.abs(C2.T @ C2 - np.eye(3)).max() < 1e-7
     assert np.allclose(att.wrap_pi(np.array([3 * np.pi, -np.pi / 2])), [-np.pi, -np.pi / 2])
+
+
+def test_compiled_kernels_match_the_formulas_for_any_batch_shape(rng):
+    """The compiled quaternion/DCM/skew kernels against the plain numpy formulas, on one
+    realization, a batch and a (2, 5) batch; broadcasting in quat_mul."""
+    for shape in [(), (1,), (7,), (2, 5)]:
+        q = att.quat_normalize(rng.normal(size=shape + (4,)))
+        p = rng.normal(size=shape + (4,))
+        v = rng.normal(size=shape + (3,)) * 0.3
+        w, x, y, z = np.moveaxis(q, -1, 0)
+        C = np.stack([np.stack([w*w + x*x - y*y - z*z, 2*(x*y - w*z), 2*(x*z + w*y)], -1),
+                      np.stack([2*(x*y + w*z), w*w - x*x + y*y - z*z, 2*(y*z - w*x)], -1),
+                      np.stack([2*(x*z - w*y), 2*(y*z + w*x), w*w - x*x - y*y + z*z], -1)], -2)
+        assert np.array_equal(att.quat_to_dcm(q), C)
+        pu = att.quat_normalize(p)
+        assert np.allclose(att.quat_to_dcm(att.quat_mul(pu, q)), att.quat_to_dcm(pu) @ C,
+                           atol=1e-14)                      # C(p q) = C(p) C(q)
+        n = np.linalg.norm(p, axis=-1, keepdims=True)
+        assert np.array_equal(att.quat_normalize(p), np.where(p[..., :1] < 0, -(p / n), p / n))
+        assert np.allclose(att.skew(v) @ v[..., None], 0.0)
+        assert np.allclose(att.quat_to_dcm(att.rotvec_to_quat(v)), _exp_so3(v), atol=1e-14)
+    one = att.quat_mul(q[0, 0], q)                       # (4,) broadcast against (2, 5, 4)
+    assert np.array_equal(one, att.quat_mul(np.broadcast_to(q[0, 0], q.shape), q))
+
+
+def _exp_so3(v):
+    """exp([v x]) by Rodrigues' formula."""
+    a = np.linalg.norm(v, axis=-1)[..., None, None]
+    K = att.skew(v / np.where(a[..., 0] > 0, a[..., 0], 1.0))
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)

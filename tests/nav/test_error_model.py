@@ -169,3 +169,95 @@ def test_levelling_couples_tilt_to_the_accelerometer_bias():
         C_est = euler_to_dcm(np.array([[*level(f_b + d), yaw]]))[0]
         psi = attitude_error_psi(C_est[None], C_true[None])[0]
         assert np.allclose(psi[:2], cross[:, axis] * 0.05, atol=2e-5), (axis, psi, cross)
+
+
+def _dense_F(layout, cfg, C_nb, f_b, w_b, lat, h, v_n):
+    """F built with numpy from the module docstring's equations, block by block: the
+    reference for the compiled fill of continuous_F."""
+    from kns_service.nav.attitude import skew
+    B = C_nb.shape[0]
+    F = np.zeros((B, layout.n_ins, layout.n_ins))
+    f_n = np.einsum("bij,bj->bi", C_nb, f_b)
+    if "dv_h" in layout:
+        F[:, layout["dv_h"], layout["psi"]] = skew(f_n)[:, :2, :]
+        return F
+    r_n, r_e = earth.radii_m(lat)
+    M = np.zeros((B, 3, 3))
+    M[:, 0, 1], M[:, 1, 0], M[:, 2, 1] = 1 / (r_e + h), -1 / (r_n + h), -np.tan(lat) / (r_e + h)
+    w_ie, w_en = earth.omega_ie_n(lat), earth.omega_en_n(lat, h, v_n)
+    dv, psi = layout["dv"], layout["psi"]
+    F[:, dv, psi] = skew(f_n)
+    F[:, dv, dv] = -skew(2 * w_ie + w_en) + skew(v_n) @ M
+    F[:, psi, psi] = -skew(w_ie + w_en)
+    F[:, psi, dv] = M
+    dr = layout["dr"]
+    F[:, dr, dv] = np.eye(3)
+    g_r = earth.gravity_mps2(lat, h) / (np.sqrt(r_n * r_e) + h)
+    F[:, dv, dr] = np.diag([-1.0, -1.0, 2.0]) * g_r[:, None, None]
+    F[:, dv, layout["ba"]] = C_nb
+    F[:, psi, layout["bg"]] = -C_nb
+    F[:, layout["ba"], layout["ba"]] = -np.eye(3) / cfg.accel_bias_tau_s
+    F[:, layout["bg"], layout["bg"]] = -np.eye(3) / cfg.gyro_bias_tau_s
+    F[:, dv, layout["sa"]] = C_nb * f_b[:, None, :]
+    F[:, psi, layout["sg"]] = -C_nb * w_b[:, None, :]
+    J = np.zeros((B, 3, 6))            # d(N w)/d(N_xy, N_xz, N_yx, N_yz, N_zx, N_zy)
+    J[:, 0, 0], J[:, 0, 1], J[:, 1, 2] = w_b[:, 1], w_b[:, 2], w_b[:, 0]
+    J[:, 1, 3], J[:, 2, 4], J[:, 2, 5] = w_b[:, 2], w_b[:, 0], w_b[:, 1]
+    F[:, psi, layout["mg"]] = -C_nb @ J
+    return F
+
+
+@pytest.mark.parametrize("blocks", [LAYOUT.blocks, ("dv_h", "psi", "tau_gnss")])
+def test_compiled_F_matches_its_equations_block_by_block(rng, blocks):
+    layout = StateLayout(blocks)
+    cfg = ErrorModelConfig()
+    B = 5
+    C_nb = quat_to_dcm(rotvec_to_quat(rng.normal(size=(B, 3))))
+    f_b = rng.normal(size=(B, 3)) * [1.0, 1.0, 9.8]
+    w_b = rng.normal(size=(B, 3)) * 0.3
+    lat, h = rng.uniform(-1.2, 1.2, B), rng.uniform(0.0, 3000.0, B)
+    v_n = rng.normal(size=(B, 3)) * 50.0
+    F = continuous_F(layout, cfg, C_nb, f_b, w_b, lat, h, v_n)
+    ref = _dense_F(layout, cfg, C_nb, f_b, w_b, lat, h, v_n)
+    assert np.allclose(F, ref, rtol=1e-12, atol=1e-300)
+    one = continuous_F(layout, cfg, C_nb[:1], f_b[:1], w_b[:1], lat[:1], h[:1], v_n[:1])
+    assert np.array_equal(one, F[:1])                 # one realization = a batch's first
+    drift = ErrorModelConfig(gyro_bias_drift_sigma_radps=1e-7, accel_bias_drift_sigma_mps2=1e-4)
+    if "ba" in layout:
+        F_drift = continuous_F(layout, drift, C_nb, f_b, w_b, lat, h, v_n)
+        assert np.all(F_drift[:, layout["ba"], layout["ba"]] == 0.0)
+        assert np.all(F_drift[:, layout["bg"], layout["bg"]] == 0.0)
+
+
+def test_history_interpolation_matches_np_interp(paper_gnss_trajectory, rng):
+    """history_at/position_at (a compiled bracket-and-blend) against np.interp on the
+    history in time order, inside it and clipped at its ends, for a batch of 3."""
+    from kns_service.nav.filter import ACCEL_BASELINE_S
+    f1, _ = _filter_with_history(paper_gnss_trajectory)
+    s1 = f1.ins.state
+    one = NavState(s1.lat_rad[0], s1.lon_rad[0], s1.h_m[0], s1.v_n_mps[0], s1.q_nb[0])
+    f = NavFilter(FilterConfig(), NavState.broadcast(one, 3), 0.01, t0_s=f1.t_s)
+    tr = paper_gnss_trajectory
+    t, dth, dv = tr.imu_increments(100.0, t_end_s=f1.t_s + 3.5)
+    for k in range(int(round(f1.t_s * 100)), len(dth)):
+        f.propagate(dth[k] + rng.normal(size=(3, 3)) * 1e-5, dv[k], 0.01)
+    ring, ht = f._history()
+    assert np.all(np.diff(ht) > 0)
+    t_q = f.t_s + np.array([-5.0, -1.234, 0.5])         # before, inside, after the history
+
+    def interp(buf, tq):
+        return np.array([[np.interp(tq[b], ht, buf[ring, b, c]) for c in range(buf.shape[2])]
+                         for b in range(3)])
+    v, a, f_n, q = f.history_at(t_q, with_attitude=True)
+    tc = np.clip(t_q, ht[0], ht[-1])
+    assert np.allclose(v, interp(f._hist_v, tc), rtol=1e-13, atol=1e-12)
+    assert np.allclose(f_n, interp(f._hist_f, tc), rtol=1e-13, atol=1e-12)
+    q_ref = interp(f._hist_q, tc)
+    assert np.allclose(q, q_ref / np.linalg.norm(q_ref, axis=-1, keepdims=True), atol=1e-14)
+    lo = np.clip(tc - 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
+    hi = np.clip(tc + 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
+    a_ref = (interp(f._hist_v, hi) - interp(f._hist_v, lo)) / (hi - lo)[:, None]
+    assert np.allclose(a, a_ref, rtol=1e-9, atol=1e-9)
+    lat, lon, h = f.position_at(t_q)
+    p_ref = interp(f._hist_p, tc)
+    assert np.allclose(np.stack([lat, lon, h], -1), p_ref, rtol=1e-15, atol=1e-9)

@@ -96,3 +96,14 @@ def test_frozen_states_get_no_correction_and_joseph_holds(rng):
     joseph = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
     assert np.allclose(P2, joseph, atol=1e-10)
     assert np.allclose(P2[:, [1, 2]][:, :, [1, 2]], P[:, [1, 2]][:, :, [1, 2]])
+
+
+def test_small_inverse_matches_lapack(rng):
+    """The cofactor inverse of 1x1 to 3x3 innovation covariances against LAPACK; a
+    singular one gives non-finite elements, not an exception."""
+    from kns_service.nav.kalman import inverse
+    for m in (1, 2, 3, 4):
+        S = np.stack([_random_spd(rng, m) for _ in range(6)])
+        assert np.allclose(inverse(S), np.linalg.inv(S), rtol=1e-12, atol=0)
+        assert np.allclose(inverse(S[:1]) @ S[:1], np.eye(m), atol=1e-13)
+    assert not np.isfinite(inverse(np.zeros((1, 2, 2)))).all()
