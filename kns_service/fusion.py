@@ -5,6 +5,7 @@ Pure: no I/O, no clock reads (time is what the caller hands in); a terrain grid 
 when configured, is read once at construction."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -139,9 +140,9 @@ class NavSolution:
 
 def quality_from_sigma(sigma_h_m: float) -> int:
     """0-100: 100 at 1 m horizontal 1-sigma, 67 at 10 m, 33 at 100 m, 0 at 1 km."""
-    if not np.isfinite(sigma_h_m):
+    if not math.isfinite(sigma_h_m):
         return 0
-    return int(np.clip(round(100.0 * (1.0 - np.log10(max(sigma_h_m, 1.0)) / 3.0)), 0, 100))
+    return min(max(round(100.0 * (1.0 - math.log10(max(sigma_h_m, 1.0)) / 3.0)), 0), 100)
 
 
 def aged(sol: NavSolution, age_s: float, accel_sigma_mps2: float) -> NavSolution:
@@ -502,7 +503,8 @@ class FusionCore:
             c_att[2, :] = c_att[:, 2] = 0.0
             c_att[2, 2] = np.pi**2
         sigma_h = float(np.sqrt(max(c_pos[0, 0] + c_pos[1, 1], 0.0) / 2.0))
-        ok = self.modes.mode != "align" and np.isfinite(s.lat_rad[0]) and np.isfinite(s.v_n_mps).all()
+        ok = (self.modes.mode != "align" and math.isfinite(s.lat_rad[0])
+              and np.isfinite(s.v_n_mps).all())
         return NavSolution(
             t_s=f.t_s, mode=self.modes.mode, valid=bool(ok),
             lat_rad=float(s.lat_rad[0]), lon_rad=float(s.lon_rad[0]), h_m=float(s.h_m[0]),

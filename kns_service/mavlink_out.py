@@ -46,9 +46,12 @@ GPS_LEAP_S = 18.0                      # GPS - UTC since 2017-01-01
 _I16 = 32767
 
 
+_UPPER_6X6 = np.triu_indices(6)           # row-major: (0,0), (0,1) .. (0,5), (1,1) ..
+
+
 def upper_triangle(m: np.ndarray) -> list[float]:
     """The 21 row-major upper-triangle elements of a 6x6 matrix (MAVLink covariance order)."""
-    return [float(m[i, j]) for i in range(6) for j in range(i, 6)]
+    return np.asarray(m, dtype=float)[_UPPER_6X6].tolist()
 
 
 def from_upper_triangle(u) -> np.ndarray:
@@ -108,6 +111,7 @@ def euler_from_psi_jacobian(euler_rad) -> np.ndarray:
 
 
 UNKNOWN_ANGLE_VAR_RAD2 = math.pi ** 2
+_EYE3 = np.eye(3)
 
 
 def attitude_covariance(sol) -> np.ndarray:
@@ -115,7 +119,7 @@ def attitude_covariance(sol) -> np.ndarray:
     the filter holds at zero variance (the heading while it is still unknown at rest) is
     reported unknown, with variance pi^2 and no correlations."""
     p = np.array(sol.cov_att_rad2, dtype=float)
-    held = ~(np.diag(p) > 0.0)
+    held = ~(p.diagonal() > 0.0)
     if held.any() and np.isfinite(p).all():
         p[held, :] = 0.0
         p[:, held] = 0.0
@@ -158,7 +162,7 @@ def velocity_covariance(sol, C_bn: np.ndarray, v_b, rate_sigma_radps: float,
         S = skew(v_b) @ C_bn
         pv_b = pv_b + S @ p_psi @ S.T
     out[:3, :3] = pv_b
-    out[3:, 3:] = np.eye(3) * rate_sigma_radps ** 2
+    np.multiply(_EYE3, rate_sigma_radps ** 2, out=out[3:, 3:])
     return out
 
 
@@ -233,6 +237,8 @@ class MavlinkOutput:
                          "GLOBAL_POSITION_INT": _Stream(_period(cfg.global_position_rate_hz)),
                          "GPS_INPUT": _Stream(_period(cfg.gps_input_rate_hz)),
                          "ESTIMATOR_STATUS": _Stream(_period(cfg.estimator_status_rate_hz))}
+        # no stream is due before this (monotonic s): the earliest of _Stream.due's limits
+        self._none_due_before_s = -math.inf
         self._builders = {"ODOMETRY": self.odometry, "GLOBAL_POSITION_INT": self.global_position_int,
                           "GPS_INPUT": self.gps_input, "ESTIMATOR_STATUS": self.estimator_status}
         self.counters = OutputCounters()
@@ -260,7 +266,13 @@ class MavlinkOutput:
 
     def due(self, t_mono_s: float) -> list[str]:
         """Names of the solution streams due at ``t_mono_s`` (advances their schedule)."""
-        return [name for name, s in self._streams.items() if s.due(t_mono_s)]
+        if t_mono_s < self._none_due_before_s:        # most primary IMU samples
+            return []
+        names = [name for name, s in self._streams.items() if s.due(t_mono_s)]
+        self._none_due_before_s = min((s.next_s - 0.25 * s.period_s
+                                       for s in self._streams.values() if s.period_s > 0.0),
+                                      default=math.inf)
+        return names
 
     def frames(self, sol, names: list[str], time_usec: int) -> list[bytes]:
         """Frames of the streams ``names`` for solution ``sol`` stamped ``time_usec``.
@@ -321,7 +333,7 @@ class MavlinkOutput:
         w = sol.omega_b_radps
         return self.mav.odometry_encode(
             time_usec, self.frame_id, self.child_frame_id, float(pos[0]), float(pos[1]),
-            float(pos[2]), [float(x) for x in q], float(v_b[0]), float(v_b[1]), float(v_b[2]),
+            float(pos[2]), q.tolist(), float(v_b[0]), float(v_b[1]), float(v_b[2]),
             float(w[0]), float(w[1]), float(w[2]), upper_triangle(pose), upper_triangle(vel),
             self.reset_counter(sol), self.estimator_type, int(max(0, min(100, sol.quality))))
 

@@ -40,6 +40,9 @@ import math
 from collections import deque
 from dataclasses import dataclass, replace
 
+import numpy as np
+from numba import njit
+
 from drivers.samples import ImuSample, TimeSync
 
 from .nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2, radii_scalar_m
@@ -448,10 +451,13 @@ class OutputPredictor:
     still in the reorder window, to the newest one (an output predictor: the outputs add
     no latency). A short strapdown integration in NED (attitude, velocity with gravity,
     Coriolis and transport rate, position); over the window (tens of ms) its errors are
-    far below the solution's."""
+    far below the solution's. The integration runs compiled (:func:`_carry_forward`): an
+    output instant carries the solution over all the pending samples (25 at 1 kHz)."""
 
     def __init__(self) -> None:
-        self._pending: deque = deque()     # (t_s, dtheta_b_rad, dv_b_mps, dt_s, omega_b_radps)
+        # (t_s, row): row = (dtheta_b_rad[3], dv_b_mps[3], dt_s, omega_b_radps[3]), or None
+        # for a rate sample without an interval (nothing to integrate)
+        self._pending: deque = deque()
         self._last_t_s: float | None = None
 
     def add(self, t_s: float, s: ImuSample) -> None:
@@ -469,12 +475,12 @@ class OutputPredictor:
             w, f = s.omega_b_radps, s.f_b_mps2
             dth, dv = (w[0] * dt, w[1] * dt, w[2] * dt), (f[0] * dt, f[1] * dt, f[2] * dt)
         else:
-            self._pending.append((t_s, None, None, 0.0, s.omega_b_radps))
+            self._pending.append((t_s, None))
             return
         if prev is not None and 0.0 < t_s - prev and abs(t_s - prev - dt) > 0.25 * dt:
             k = (t_s - prev) / dt
             dth, dv, dt = tuple(x * k for x in dth), tuple(x * k for x in dv), t_s - prev
-        self._pending.append((t_s, dth, dv, dt, w))
+        self._pending.append((t_s, (*dth, *dv, dt, *w)))
 
     def released(self, t_core_s: float) -> None:
         """Forget the samples the core has taken (time <= ``t_core_s``)."""
@@ -490,51 +496,74 @@ class OutputPredictor:
     def predict(self, sol, bias=None):
         """``sol`` (a NavSolution at the core's time) carried to the newest pending IMU
         sample. ``bias``: optional (gyro_bias_radps, accel_bias_mps2) 3-tuples to compensate."""
-        items = [it for it in self._pending if it[0] > sol.t_s]
+        t_sol = sol.t_s
+        items = [it for it in self._pending if it[0] > t_sol]
         if not items:
             return sol
-        bg, ba = bias if bias is not None else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-        lat, lon, h = sol.lat_rad, sol.lon_rad, sol.h_m
-        vn, ve, vd = sol.v_n_mps
-        q0, q1, q2, q3 = sol.q_nb
-        r_n, r_e = radii_scalar_m(lat)
-        g = gravity_scalar_mps2(lat, h)
-        sin_l, cos_l = math.sin(lat), math.cos(lat)
-        w_ie_n, w_ie_d = OMEGA_IE_RADPS * cos_l, -OMEGA_IE_RADPS * sin_l
-        w_b = sol.omega_b_radps
-        t_s = sol.t_s
-        for t_s, dth, dv, dt, w in items:
-            if dth is None:
-                continue
-            ax, ay, az = dth[0] - bg[0] * dt, dth[1] - bg[1] * dt, dth[2] - bg[2] * dt
-            ux, uy, uz = dv[0] - ba[0] * dt, dv[1] - ba[1] * dt, dv[2] - ba[2] * dt
-            w_b = (w[0] - bg[0], w[1] - bg[1], w[2] - bg[2])
-            # navigation-frame rate (Earth + transport), applied as a left rotation
-            rn, re = r_n + h, r_e + h
-            w_en_n, w_en_e, w_en_d = ve / re, -vn / rn, -ve * sin_l / (cos_l * re)
-            nx, ny, nz = -(w_ie_n + w_en_n) * dt, -w_en_e * dt, -(w_ie_d + w_en_d) * dt
-            q0, q1, q2, q3 = _qmul(*_qrot(nx, ny, nz), *_qmul(q0, q1, q2, q3, *_qrot(ax, ay, az)))
-            # specific force to NED, gravity, Coriolis and transport
-            fx, fy, fz = _rotate(q0, q1, q2, q3, ux, uy, uz)
-            cx, cy, cz = 2.0 * w_ie_n + w_en_n, w_en_e, 2.0 * w_ie_d + w_en_d
-            cor_n, cor_e, cor_d = cy * vd - cz * ve, cz * vn - cx * vd, cx * ve - cy * vn
-            vn1 = vn + fx - cor_n * dt
-            ve1 = ve + fy - cor_e * dt
-            vd1 = vd + fz + (g - cor_d) * dt
-            lat += 0.5 * (vn + vn1) * dt / rn
-            lon += 0.5 * (ve + ve1) * dt / (re * cos_l)
-            h -= 0.5 * (vd + vd1) * dt
-            vn, ve, vd = vn1, ve1, vd1
+        rows = [row for _, row in items if row is not None]
+        nav = np.array((sol.lat_rad, sol.lon_rad, sol.h_m, *sol.v_n_mps, *sol.q_nb,
+                        *sol.omega_b_radps))
+        if rows:
+            bg, ba = bias if bias is not None else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            _carry_forward(nav, np.array((*bg, *ba)), np.array(rows))
+        lat, lon, h, vn, ve, vd, q0, q1, q2, q3, wx, wy, wz = nav.tolist()
         norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
         q0, q1, q2, q3 = q = (q0 / norm, q1 / norm, q2 / norm, q3 / norm)
         euler = (math.atan2(2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2)),
                  -math.asin(max(-1.0, min(1.0, 2.0 * (q1 * q3 - q0 * q2)))),
                  math.atan2(2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q2 * q2 + q3 * q3)))
-        return replace(sol, t_s=t_s, lat_rad=lat, lon_rad=lon, h_m=h, v_n_mps=(vn, ve, vd),
-                       q_nb=q, euler_rad=euler, omega_b_radps=tuple(w_b))
+        return replace(sol, t_s=items[-1][0], lat_rad=lat, lon_rad=lon, h_m=h,
+                       v_n_mps=(vn, ve, vd), q_nb=q, euler_rad=euler, omega_b_radps=(wx, wy, wz))
 
 
-def _qrot(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+@njit(cache=True, error_model="numpy")
+def _carry_forward(nav, bias, rows):
+    """The predictor's integration, in place on nav = (lat_rad, lon_rad, h_m, v_n_mps[3],
+    q_nb[4], omega_b_radps[3]) over the IMU ``rows`` (dtheta_b_rad[3], dv_b_mps[3], dt_s,
+    omega_b_radps[3]) compensated with ``bias`` (gyro rad/s[3], accel m/s^2[3]); radii,
+    gravity and Earth rate at the starting position. omega_b_radps ends as the last
+    compensated rate; q_nb is left unnormalized."""
+    lat, lon, h = nav[0], nav[1], nav[2]
+    vn, ve, vd = nav[3], nav[4], nav[5]
+    q0, q1, q2, q3 = nav[6], nav[7], nav[8], nav[9]
+    r_n, r_e = radii_scalar_m(lat)
+    g = gravity_scalar_mps2(lat, h)
+    sin_l, cos_l = math.sin(lat), math.cos(lat)
+    w_ie_n, w_ie_d = OMEGA_IE_RADPS * cos_l, -OMEGA_IE_RADPS * sin_l
+    for k in range(rows.shape[0]):
+        dt = rows[k, 6]
+        ax, ay, az = (rows[k, 0] - bias[0] * dt, rows[k, 1] - bias[1] * dt,
+                      rows[k, 2] - bias[2] * dt)
+        ux, uy, uz = (rows[k, 3] - bias[3] * dt, rows[k, 4] - bias[4] * dt,
+                      rows[k, 5] - bias[5] * dt)
+        for i in range(3):
+            nav[10 + i] = rows[k, 7 + i] - bias[i]
+        # navigation-frame rate (Earth + transport), applied as a left rotation
+        rn, re = r_n + h, r_e + h
+        w_en_n, w_en_e, w_en_d = ve / re, -vn / rn, -ve * sin_l / (cos_l * re)
+        nx, ny, nz = -(w_ie_n + w_en_n) * dt, -w_en_e * dt, -(w_ie_d + w_en_d) * dt
+        b0, b1, b2, b3 = _qrot(ax, ay, az)
+        m0, m1, m2, m3 = _qmul(q0, q1, q2, q3, b0, b1, b2, b3)
+        a0, a1, a2, a3 = _qrot(nx, ny, nz)
+        q0, q1, q2, q3 = _qmul(a0, a1, a2, a3, m0, m1, m2, m3)
+        # specific force to NED, gravity, Coriolis and transport
+        fx, fy, fz = _rotate(q0, q1, q2, q3, ux, uy, uz)
+        cx, cy, cz = 2.0 * w_ie_n + w_en_n, w_en_e, 2.0 * w_ie_d + w_en_d
+        cor_n, cor_e, cor_d = cy * vd - cz * ve, cz * vn - cx * vd, cx * ve - cy * vn
+        vn1 = vn + fx - cor_n * dt
+        ve1 = ve + fy - cor_e * dt
+        vd1 = vd + fz + (g - cor_d) * dt
+        lat += 0.5 * (vn + vn1) * dt / rn
+        lon += 0.5 * (ve + ve1) * dt / (re * cos_l)
+        h -= 0.5 * (vd + vd1) * dt
+        vn, ve, vd = vn1, ve1, vd1
+    nav[0], nav[1], nav[2] = lat, lon, h
+    nav[3], nav[4], nav[5] = vn, ve, vd
+    nav[6], nav[7], nav[8], nav[9] = q0, q1, q2, q3
+
+
+@njit(cache=True, error_model="numpy")
+def _qrot(x, y, z):
     """Quaternion of the rotation vector (x, y, z), rad."""
     a = math.sqrt(x * x + y * y + z * z)
     if a < 1e-9:
@@ -543,6 +572,7 @@ def _qrot(x: float, y: float, z: float) -> tuple[float, float, float, float]:
     return math.cos(0.5 * a), x * s, y * s, z * s
 
 
+@njit(cache=True, error_model="numpy")
 def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
     """Hamilton product a * b."""
     return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
@@ -551,6 +581,7 @@ def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
             a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
 
 
+@njit(cache=True, error_model="numpy")
 def _rotate(q0, q1, q2, q3, x, y, z):
     """Vector (x, y, z) rotated by the unit quaternion q (b -> n for q_nb)."""
     tx = 2.0 * (q2 * z - q3 * y)

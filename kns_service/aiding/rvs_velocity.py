@@ -23,6 +23,8 @@ import numpy as np
 from ..configschema import param
 from ..nav.attitude import quat_to_dcm, skew
 
+_EYE3 = np.eye(3)
+
 
 @dataclass(frozen=True)
 class DopplerConfig:
@@ -45,10 +47,10 @@ def doppler_prediction(nav, t_s):
     tau = nav.est.extra["tau_rvs"][:, 0]
     gamma = nav.est.extra["gamma"]
     k = nav.est.extra["k_rvs"][:, 0]
-    t = np.full(nav.B, t_s) - tau
+    t = t_s - tau
     v_n, a_n, f_n, q = nav.history_at(t, with_attitude=True)
     C_bn = np.swapaxes(quat_to_dcm(q), -1, -2)
-    C_ab = np.eye(3) - skew(gamma)
+    C_ab = _EYE3 - skew(gamma)
     M = (1.0 + k)[:, None, None] * (C_ab @ C_bn)
     v_b = np.einsum("bij,bj->bi", C_bn, v_n)
     y_hat = np.einsum("bij,bj->bi", M, v_n)
@@ -63,7 +65,7 @@ def doppler_prediction(nav, t_s):
 def doppler_measurement(nav, layout, t_s: float, vx_a_mps, vz_a_mps, cfg: DopplerConfig):
     """(innovation (B,2), H (B,2,n), R (B,2,2), speed_ok (B,)) of a Doppler sample."""
     y_hat, M, v_b, v_n, C_ab, f_n, dy_dt, tau, k = doppler_prediction(nav, t_s)
-    y = np.stack([np.asarray(vx_a_mps, float), np.asarray(vz_a_mps, float)], axis=-1)
+    y = np.array([vx_a_mps, vz_a_mps], dtype=float).T         # (B, 2)
     z = y_hat[:, :2] - y
     B = nav.B
     H = np.zeros((B, 2, layout.n))
@@ -80,11 +82,12 @@ def doppler_measurement(nav, layout, t_s: float, vx_a_mps, vz_a_mps, cfg: Dopple
         H[:, :, layout["tau_rvs"].start] = dy_dt[:, :2]
     if "k_rvs" in layout:
         H[:, :, layout["k_rvs"].start] = -np.einsum("bij,bj->bi", C_ab, v_b)[:, :2]
-    speed = np.linalg.norm(v_b, axis=-1)
+    speed = np.sqrt(np.add.reduce(v_b * v_b, axis=-1))          # |v_b|
     sig = cfg.sigma_mps(speed)
     R = np.zeros((B, 2, 2))
     R[:, 0, 0] = R[:, 1, 1] = sig**2
     # the INS velocity noise of the last tau, in antenna axes (as for GNSS velocity)
     q = nav.velocity_noise_over(tau)
-    R += np.einsum("bij,bj,bkj->bik", M[:, :2, :], q, M[:, :2, :])
+    M_xy = M[:, :2, :]
+    R += (M_xy * q[:, None, :]) @ np.swapaxes(M_xy, -1, -2)       # M_xy diag(q) M_xy^T
     return z, H, R, speed >= cfg.min_speed_mps

@@ -6,6 +6,7 @@ from frame b to frame a. Euler angles are ``[roll, pitch, yaw]`` (ZYX).
 The functions the filter calls for every realization at every step (skew, quat_mul,
 quat_normalize, quat_to_dcm, rotvec_to_quat) loop over the flattened batch in compiled
 code (numba): on one realization numpy's per-call overhead would be most of their cost.
+Their kernels (``*_rows``, on (N, ...) rows) are also called from other compiled code.
 """
 from __future__ import annotations
 
@@ -31,12 +32,13 @@ def skew(v):
     """Cross-product matrix [v x], shape (..., 3, 3)."""
     v = np.asarray(v, dtype=float)
     out = np.empty(v.shape + (3,))
-    _skew(_rows(v, 3), out.reshape(-1, 3, 3))
+    skew_rows(_rows(v, 3), out.reshape(-1, 3, 3))
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _skew(v, out):
+def skew_rows(v, out):
+    """[v x] of each row v (N, 3) into out (N, 3, 3)."""
     for k in range(v.shape[0]):
         x, y, z = v[k, 0], v[k, 1], v[k, 2]
         out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = 0.0, -z, y
@@ -62,12 +64,13 @@ def quat_mul(p, q):
     """Hamilton product p * q; ``q_ac = quat_mul(q_ab, q_bc)``."""
     p, q, shape = _broadcast(p, q)
     out = np.empty(shape)
-    _quat_mul(_rows(p, 4), _rows(q, 4), out.reshape(-1, 4))
+    quat_mul_rows(_rows(p, 4), _rows(q, 4), out.reshape(-1, 4))
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _quat_mul(p, q, out):
+def quat_mul_rows(p, q, out):
+    """p * q row by row, (N, 4); out may be p or q."""
     for k in range(p.shape[0]):
         pw, px, py, pz = p[k, 0], p[k, 1], p[k, 2], p[k, 3]
         qw, qx, qy, qz = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
@@ -88,12 +91,13 @@ def quat_normalize(q):
     """Unit quaternion with non-negative scalar part."""
     q = np.asarray(q, dtype=float)
     out = np.empty(q.shape)
-    _quat_normalize(_rows(q, 4), out.reshape(-1, 4))
+    quat_normalize_rows(_rows(q, 4), out.reshape(-1, 4))
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _quat_normalize(q, out):
+def quat_normalize_rows(q, out):
+    """quat_normalize row by row, (N, 4); out may be q."""
     for k in range(q.shape[0]):
         n = np.sqrt(q[k, 0] * q[k, 0] + q[k, 1] * q[k, 1] + q[k, 2] * q[k, 2]
                     + q[k, 3] * q[k, 3])
@@ -106,12 +110,13 @@ def quat_to_dcm(q):
     """DCM C_ab of a unit quaternion q_ab."""
     q = np.asarray(q, dtype=float)
     out = np.empty(q.shape[:-1] + (3, 3))
-    _quat_to_dcm(_rows(q, 4), out.reshape(-1, 3, 3))
+    quat_to_dcm_rows(_rows(q, 4), out.reshape(-1, 3, 3))
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _quat_to_dcm(q, out):
+def quat_to_dcm_rows(q, out):
+    """quat_to_dcm of each row q (N, 4) into out (N, 3, 3)."""
     for k in range(q.shape[0]):
         w, x, y, z = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
         out[k, 0, 0] = w * w + x * x - y * y - z * z
@@ -179,7 +184,7 @@ def dcm_to_euler(C):
     C = np.asarray(C, dtype=float)
     out = np.empty(C.shape[:-2] + (3,))
     out[..., 0] = np.arctan2(C[..., 2, 1], C[..., 2, 2])
-    out[..., 1] = -np.arcsin(np.clip(C[..., 2, 0], -1.0, 1.0))
+    out[..., 1] = -np.arcsin(np.minimum(np.maximum(C[..., 2, 0], -1.0), 1.0))
     out[..., 2] = np.arctan2(C[..., 1, 0], C[..., 0, 0])
     return out
 
@@ -207,12 +212,13 @@ def rotvec_to_quat(phi):
     """Quaternion of the rotation vector phi (rad); series expansion near zero."""
     phi = np.asarray(phi, dtype=float)
     out = np.empty(phi.shape[:-1] + (4,))
-    _rotvec_to_quat(_rows(phi, 3), out.reshape(-1, 4))
+    rotvec_to_quat_rows(_rows(phi, 3), out.reshape(-1, 4))
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _rotvec_to_quat(phi, out):
+def rotvec_to_quat_rows(phi, out):
+    """rotvec_to_quat of each row phi (N, 3) into out (N, 4)."""
     for k in range(phi.shape[0]):
         x, y, z = phi[k, 0], phi[k, 1], phi[k, 2]
         a2 = x * x + y * y + z * z

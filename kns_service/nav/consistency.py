@@ -15,6 +15,7 @@ Pure computation: no I/O, no clock.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,7 @@ class _Track:
     mean: np.ndarray          # (B,) weighted mean of NIS / dof
     n: np.ndarray             # (B,) updates seen
     bound: float              # the mean's chi-square bound
+    excess: np.ndarray        # (B,) NisMonitor.excess, as of the last update (read-only)
 
 
 class NisMonitor:
@@ -55,13 +57,14 @@ class NisMonitor:
         t = self._tracks.get(name)
         if t is None or t.dof != dof:
             t = self._tracks[name] = _Track(dof, np.ones(self.B), np.zeros(self.B, int),
-                                            self.bound(dof))
+                                            self.bound(dof), _read_only(np.ones(self.B)))
         r = np.asarray(nis, float)
-        if gate is not None and np.isfinite(gate):
+        if gate is not None and math.isfinite(gate):
             r = np.minimum(r, gate)
         r = np.where(np.isfinite(r), r, t.mean * dof) / dof
         t.mean = np.where(considered, self._lam * t.mean + (1.0 - self._lam) * r, t.mean)
         t.n = t.n + considered
+        t.excess = _read_only(np.where((t.n >= self.window) & (t.mean > t.bound), t.mean, 1.0))
 
     def ratio(self, name: str) -> np.ndarray:
         """Weighted mean NIS / dof of ``name`` over its bound (B,): > 1 inconsistent; NaN
@@ -77,7 +80,7 @@ class NisMonitor:
         t = self._tracks.get(name)
         if t is None:
             return np.ones(self.B)
-        return np.where((t.n >= self.window) & (t.mean > t.bound), t.mean, 1.0)
+        return t.excess                    # found at the update: excess() is asked far more
 
     def inconsistent(self, name: str) -> np.ndarray:
         """Whether ``name`` is judged inconsistent (B,)."""
@@ -87,3 +90,8 @@ class NisMonitor:
     def names(self) -> list[str]:
         """The measurement names seen."""
         return list(self._tracks)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a

@@ -20,7 +20,8 @@ from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
 from .consistency import NisMonitor
-from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
+from .attitude import (quat_mul, quat_mul_rows, quat_normalize_rows, quat_to_dcm,
+                       rotvec_to_quat_rows)
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
 from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
@@ -32,7 +33,6 @@ HISTORY_ATTITUDE_CORRECTION_RAD = 1e-3
 # centred: a one-sample difference carries the accelerometer's noise (for a vibrating
 # MEMS IMU ~1 m/s^2 at 50 Hz), which the latency state would take for acceleration
 ACCEL_BASELINE_S = 0.2
-_ACCEL_BASELINE_OFFSETS_S = np.array([0.0, -0.5 * ACCEL_BASELINE_S, 0.5 * ACCEL_BASELINE_S])[:, None]
 PAPER_BLOCKS = ("dv_h", "psi", "tau_gnss")
 FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", "gnss_vb")
 PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
@@ -158,6 +158,8 @@ class NavFilter:
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
         self._feedback_idx = np.array(self.layout.feedback_indices(), dtype=np.int64)
+        self._nav_starts = np.array([self.layout[b].start if b in self.layout else -1
+                                     for b in ("dr", "dv", "dv_h", "psi")])
         self._block_indices: dict[tuple, list[int]] = {}      # blocks -> their states
         self._gyro_N = None               # estimated gyro misalignment matrix, once learnt
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
@@ -311,15 +313,13 @@ class NavFilter:
         if hist is None:                                      # just reset: the present only
             s, zero = self.ins.state, np.zeros((self.B, 3))
             return (s.v_n_mps, zero, zero, s.q_nb) if with_attitude else (s.v_n_mps, zero, zero)
-        ht = hist[1]
-        # the time (clipped to the history) and the ends of the acceleration's baseline
-        # around it (clipped again), found at once: (3, B)
-        t = np.minimum(np.maximum(np.asarray(t_s, dtype=float), ht[0]), ht[-1])
-        at, tq = self._interpolator(hist, t + _ACCEL_BASELINE_OFFSETS_S)
-        v = at(self._hist_v)
-        a = (v[2] - v[1]) / (tq[2] - tq[1])[:, None]
-        out = (v[0], a, at(self._hist_f)[0])
-        return out + (quat_normalize(at(self._hist_q)[0]),) if with_attitude else out
+        ring, ht = hist
+        B = self.B
+        v, a, f = np.empty((B, 3)), np.empty((B, 3)), np.empty((B, 3))
+        q = np.empty((B, 4))
+        _history_at(ht, ring, self._batch_times(t_s), ACCEL_BASELINE_S, self._hist_v,
+                    self._hist_f, self._hist_q, with_attitude, v, a, f, q)
+        return (v, a, f, q) if with_attitude else (v, a, f)
 
     def position_at(self, t_s):
         """INS (lat_rad, lon_rad, h_m) at times t_s (B,), from the IMU-rate history."""
@@ -327,8 +327,17 @@ class NavFilter:
         if hist is None:
             s = self.ins.state
             return s.lat_rad, s.lon_rad, s.h_m
-        p = self._interpolator(hist, t_s)[0](self._hist_p)
+        ring, ht = hist
+        p = np.empty((self.B, 3))
+        _interpolate(ht, ring, self._batch_times(t_s), self._hist_p, p)
         return p[:, 0], p[:, 1], p[:, 2]
+
+    def _batch_times(self, t_s):
+        """Times t_s as a contiguous float array (B,)."""
+        t = np.asarray(t_s, dtype=float)
+        if t.shape != (self.B,):
+            t = np.broadcast_to(t, (self.B,))
+        return np.ascontiguousarray(t)
 
     def _history(self):
         """(ring indices in time order, their times) of the history buffers, or None
@@ -345,27 +354,6 @@ class NavFilter:
         """Empty the history (after a reset of the solution)."""
         self._hist_t[:] = -np.inf
         self._hist_order_at = -1
-
-    def _interpolator(self, hist, t_s):
-        """(interpolate, t): ``interpolate(buffer)`` gives the buffer's value at times t_s
-        (..., B), clipped to the history as ``t``, from the two bracketing entries of each
-        realization (found once for every buffer)."""
-        ring, ht = hist
-        t = np.asarray(t_s, dtype=float)
-        if t.shape[-1:] != (self.B,):
-            t = np.broadcast_to(t, np.broadcast_shapes(t.shape, (self.B,)))
-        shape = t.shape
-        t_clipped, w = np.empty(shape), np.empty(shape)
-        i0, i1 = np.empty(shape, np.int64), np.empty(shape, np.int64)
-        _bracket(ht, ring, np.ascontiguousarray(t).reshape(-1), t_clipped.reshape(-1),
-                 i0.reshape(-1), i1.reshape(-1), w.reshape(-1))
-
-        def interpolate(buf):
-            out = np.empty(shape + buf.shape[2:])
-            _lerp(buf, i0.reshape(-1), i1.reshape(-1), w.reshape(-1),
-                  out.reshape(-1, buf.shape[2]))
-            return out
-        return interpolate, t_clipped
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True,
@@ -410,33 +398,22 @@ class NavFilter:
         self.test_ratios[name] = (np.where(considered, nis / thr, old), self.t_s)
 
     def feedback(self) -> None:
-        """Move the estimated INS errors into the solution and sensor estimates; reset."""
+        """Move the estimated INS errors into the solution and sensor estimates; reset.
+        Position, velocity and attitude (and their history, which the latency-compensated
+        measurements read) in a compiled loop over the realizations, see _feed_back_nav."""
         L, x, s = self.layout, self.x, self.ins.state
-        if "dr" in L:
-            dr = x[:, L["dr"]]
-            r_n, r_e = earth.radii_m(s.lat_rad)
-            d_lat = dr[:, 0] / (r_n + s.h_m)
-            d_lon = dr[:, 1] / ((r_e + s.h_m) * np.cos(s.lat_rad))
-            s.lat_rad = s.lat_rad - d_lat
-            s.lon_rad = s.lon_rad - d_lon
-            s.h_m = s.h_m + dr[:, 2]
-            self._hist_p -= np.array([d_lat, d_lon, -dr[:, 2]]).T[None]
-        dv = np.zeros((self.B, 3))
-        if "dv" in L:
-            dv = x[:, L["dv"]]
-        elif "dv_h" in L:
-            dv[:, :2] = x[:, L["dv_h"]]
-        s.v_n_mps = s.v_n_mps - dv
-        self._hist_v -= dv[None]                       # keep the latency history consistent
-        if "psi" in L:
-            # C_true = exp([psi x]) C_est
-            psi = x[:, L["psi"]]
-            dq = rotvec_to_quat(psi)
-            s.q_nb = quat_normalize(quat_mul(dq, s.q_nb))
-            if np.abs(psi).max() > HISTORY_ATTITUDE_CORRECTION_RAD:
-                # a large correction (alignment): the attitude history follows; small ones
-                # change the RVS velocity prediction by less than V * 1e-3 for one latency
-                self._hist_q = quat_mul(dq[None], self._hist_q)
+        B = self.B
+        lat, lon, h = np.empty(B), np.empty(B), np.empty(B)
+        v_n, q_nb = np.empty((B, 3)), np.empty((B, 4))
+        dq = np.empty((B, 4))
+        psi_max = _feed_back_nav(x, self._nav_starts, _rows(s.lat_rad, B), _rows(s.lon_rad, B),
+                                 _rows(s.h_m, B), _rows(s.v_n_mps, B, 3), _rows(s.q_nb, B, 4),
+                                 self._hist_p, self._hist_v, lat, lon, h, v_n, q_nb, dq)
+        s.lat_rad, s.lon_rad, s.h_m, s.v_n_mps, s.q_nb = lat, lon, h, v_n, q_nb
+        if psi_max > HISTORY_ATTITUDE_CORRECTION_RAD:
+            # a large correction (alignment): the attitude history follows; small ones
+            # change the RVS velocity prediction by less than V * 1e-3 for one latency
+            self._hist_q = quat_mul(dq[None], self._hist_q)
         e = self.est
         if "bg" in L:
             e.gyro_bias_radps = e.gyro_bias_radps + x[:, L["bg"]]
@@ -547,28 +524,103 @@ class NavFilter:
 
 
 @njit(cache=True, error_model="numpy")
-def _bracket(ht, ring, t, t_clipped, i0, i1, w):
-    """For each time t (flattened (..., B)): t clipped to the history's times ht (oldest
-    first), the ring indices i0, i1 of the entries bracketing it and the weight w of i1."""
+def _bracket(ht, t):
+    """(t clipped to the history's times ht (oldest first) as np.clip does, the index j in
+    ht of the entry before it, the weight of entry j + 1)."""
     n = ht.shape[0]
-    for k in range(t.shape[0]):
-        tk = t[k]                  # clipped as np.clip does: a NaN stays NaN
-        if tk < ht[0]:
-            tk = ht[0]
-        elif tk > ht[n - 1]:
-            tk = ht[n - 1]
-        j = min(max(np.searchsorted(ht, tk) - 1, 0), n - 2)
-        t_clipped[k] = tk
-        w[k] = (tk - ht[j]) / (ht[j + 1] - ht[j])
-        i0[k], i1[k] = ring[j], ring[j + 1]
+    if t < ht[0]:
+        t = ht[0]
+    elif t > ht[n - 1]:
+        t = ht[n - 1]
+    j = min(max(np.searchsorted(ht, t) - 1, 0), n - 2)
+    return t, j, (t - ht[j]) / (ht[j + 1] - ht[j])
 
 
 @njit(cache=True, error_model="numpy")
-def _lerp(buf, i0, i1, w, out):
-    """out[k] = buf[i0[k], b] (1 - w[k]) + buf[i1[k], b] w[k] for the history buffer buf
-    (n, B, m), b = k mod B the realization of flattened time k."""
-    B = buf.shape[1]
-    for k in range(i0.shape[0]):
-        b = k % B
-        for c in range(buf.shape[2]):
-            out[k, c] = buf[i0[k], b, c] * (1.0 - w[k]) + buf[i1[k], b, c] * w[k]
+def _blend(buf, ring, b, j, w, out):
+    """out = buf[j] (1 - w) + buf[j + 1] w for realization b (j in time order)."""
+    i0, i1 = ring[j], ring[j + 1]
+    for c in range(buf.shape[2]):
+        out[c] = buf[i0, b, c] * (1.0 - w) + buf[i1, b, c] * w
+
+
+@njit(cache=True, error_model="numpy")
+def _interpolate(ht, ring, t, buf, out):
+    """out[b] = the history buffer buf (n, B, m) at time t[b] (clipped to the history)."""
+    for b in range(t.shape[0]):
+        _, j, w = _bracket(ht, t[b])
+        _blend(buf, ring, b, j, w, out[b])
+
+
+@njit(cache=True, error_model="numpy")
+def _history_at(ht, ring, t, baseline, hist_v, hist_f, hist_q, with_q, v, a, f, q):
+    """NavFilter.history_at per realization: v, f (and q, normalized) at t[b] clipped to
+    the history; a = the velocity change between the ends of the baseline centred on
+    that time (each clipped again) over their interval."""
+    lo, hi = np.empty(3), np.empty(3)
+    for b in range(t.shape[0]):
+        tb, j, w = _bracket(ht, t[b])
+        _blend(hist_v, ring, b, j, w, v[b])
+        _blend(hist_f, ring, b, j, w, f[b])
+        if with_q:
+            _blend(hist_q, ring, b, j, w, q[b])
+        t_lo, j, w = _bracket(ht, tb - 0.5 * baseline)
+        _blend(hist_v, ring, b, j, w, lo)
+        t_hi, j, w = _bracket(ht, tb + 0.5 * baseline)
+        _blend(hist_v, ring, b, j, w, hi)
+        for c in range(3):
+            a[b, c] = (hi[c] - lo[c]) / (t_hi - t_lo)
+    if with_q:
+        quat_normalize_rows(q, q)
+
+
+def _rows(a, B, width=None):
+    """``a`` as a contiguous float array (B,) or (B, width)."""
+    a = np.ascontiguousarray(a, dtype=float)
+    shape = (B,) if width is None else (B, width)
+    return a if a.shape == shape else a.reshape(shape)
+
+
+@njit(cache=True, error_model="numpy")
+def _feed_back_nav(x, starts, lat, lon, h, v_n, q_nb, hist_p, hist_v,
+                   lat_out, lon_out, h_out, v_out, q_out, dq):
+    """The error states dr (NED m), dv (or dv_h) and psi of x (B, n) (``starts``: their
+    first indices, -1 absent) moved into the solution: position (radii at the estimate),
+    velocity and attitude C_true = exp([psi x]) C_est (``dq`` the rotation), written to the
+    ``*_out`` arrays; the position and velocity histories shifted by the same amounts.
+    Returns the largest |psi| component (0 without psi)."""
+    i_dr, i_dv, i_dvh, i_psi = starts[0], starts[1], starts[2], starts[3]
+    B = x.shape[0]
+    psi_max = 0.0
+    psi = np.empty((B, 3))
+    for b in range(B):
+        lat_out[b], lon_out[b], h_out[b] = lat[b], lon[b], h[b]
+        if i_dr >= 0:
+            r_n, r_e = earth.radii_scalar_m(lat[b])
+            d_lat = x[b, i_dr] / (r_n + h[b])
+            d_lon = x[b, i_dr + 1] / ((r_e + h[b]) * np.cos(lat[b]))
+            d_h = -x[b, i_dr + 2]
+            lat_out[b], lon_out[b], h_out[b] = lat[b] - d_lat, lon[b] - d_lon, h[b] - d_h
+            for k in range(hist_p.shape[0]):
+                hist_p[k, b, 0] -= d_lat
+                hist_p[k, b, 1] -= d_lon
+                hist_p[k, b, 2] -= d_h
+        for c in range(3):
+            dv = 0.0
+            if i_dv >= 0:
+                dv = x[b, i_dv + c]
+            elif i_dvh >= 0 and c < 2:
+                dv = x[b, i_dvh + c]
+            v_out[b, c] = v_n[b, c] - dv
+            for k in range(hist_v.shape[0]):
+                hist_v[k, b, c] -= dv
+        for c in range(3):
+            psi[b, c] = x[b, i_psi + c] if i_psi >= 0 else 0.0
+            psi_max = max(psi_max, abs(psi[b, c]))
+    if i_psi >= 0:
+        rotvec_to_quat_rows(psi, dq)
+        quat_mul_rows(dq, q_nb, q_out)
+        quat_normalize_rows(q_out, q_out)
+    else:
+        q_out[:] = q_nb
+    return psi_max

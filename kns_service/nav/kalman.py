@@ -39,23 +39,77 @@ def predict(x, P, Phi, Qd):
 def predict_blocks(x, P, Phi_ins, Phi_static, q_psd, dt_s):
     """Same as :func:`predict` for a block-diagonal transition diag(Phi_ins (B, m, m),
     Phi_static (r, r)), with Qd = diag(q_psd) dt, q_psd (n,) or (B, n); P is updated in
-    place."""
-    m = Phi_ins.shape[-1]
-    PhiT = np.ascontiguousarray(np.swapaxes(Phi_ins, -1, -2))
-    P_ii = P[:, :m, :m]
-    P_ir = P[:, :m, m:]
-    P_rr = P[:, m:, m:]
-    new_ii = (Phi_ins @ P_ii) @ PhiT
-    new_ir = (Phi_ins @ P_ir) @ Phi_static.T
-    new_rr = (Phi_static @ P_rr) @ Phi_static.T
-    P[:, :m, :m] = new_ii
-    P[:, :m, m:] = new_ir
-    P[:, m:, :m] = np.swapaxes(new_ir, -1, -2)
-    P[:, m:, m:] = new_rr
-    idx = np.arange(P.shape[-1])
-    P[:, idx, idx] += q_psd * dt_s
-    x = np.concatenate([(Phi_ins @ x[:, :m, None])[..., 0], x[:, m:] @ Phi_static.T], axis=1)
-    return x, P
+    place. A compiled loop over the realizations: (Phi_ins P_ii) Phi_ins^T,
+    (Phi_ins P_ir) Phi_static^T and its transpose, (Phi_static P_rr) Phi_static^T."""
+    B, n = x.shape
+    q = np.ascontiguousarray(np.broadcast_to(np.asarray(q_psd, dtype=float), (B, n)))
+    x_new = np.empty((B, n))
+    _predict_blocks(np.ascontiguousarray(x, dtype=float), P,
+                    np.ascontiguousarray(Phi_ins, dtype=float),
+                    np.ascontiguousarray(Phi_static, dtype=float), q, float(dt_s), x_new)
+    return x_new, P
+
+
+@njit(cache=True, error_model="numpy")
+def _predict_blocks(x, P, Phi, Phi_s, q, dt, x_new):
+    # every product as rows of sums of scaled rows (contiguous inner loops)
+    B, n = x.shape
+    m = Phi.shape[1]
+    r = n - m
+    A = np.empty((m, n))                         # Phi_ins @ P[:m, :] (rows of ii and ir)
+    S = np.empty((r, r))                         # Phi_static @ P_rr
+    FT = np.empty((m, m))
+    ST = np.ascontiguousarray(Phi_s.T)
+    for b in range(B):
+        Pb, F = P[b], Phi[b]
+        for i in range(m):
+            for j in range(m):
+                FT[j, i] = F[i, j]
+        A[:] = 0.0
+        for i in range(m):
+            for k in range(m):
+                f = F[i, k]
+                for j in range(n):
+                    A[i, j] += f * Pb[k, j]
+        S[:] = 0.0
+        for i in range(r):
+            for k in range(r):
+                f = Phi_s[i, k]
+                if f != 0.0:
+                    for j in range(r):
+                        S[i, j] += f * Pb[m + k, m + j]
+        for i in range(m):
+            for j in range(n):
+                Pb[i, j] = 0.0
+            for k in range(m):
+                a = A[i, k]
+                for j in range(m):
+                    Pb[i, j] += a * FT[k, j]
+            for k in range(r):
+                a = A[i, m + k]
+                for j in range(r):
+                    Pb[i, m + j] += a * ST[k, j]
+            for j in range(r):
+                Pb[m + j, i] = Pb[i, m + j]
+        for i in range(r):
+            for j in range(r):
+                Pb[m + i, m + j] = 0.0
+            for k in range(r):
+                a = S[i, k]
+                for j in range(r):
+                    Pb[m + i, m + j] += a * ST[k, j]
+        for i in range(n):
+            Pb[i, i] += q[b, i] * dt
+        for i in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += F[i, k] * x[b, k]
+            x_new[b, i] = acc
+        for i in range(r):
+            acc = 0.0
+            for k in range(r):
+                acc += Phi_s[i, k] * x[b, m + k]
+            x_new[b, m + i] = acc
 
 
 def symmetrize(P):
