@@ -59,7 +59,7 @@ from .fusion import FusionCore, aged
 from .health import HealthMonitor, SdNotify, format_rates, format_rejections
 from .mavlink_out import MavlinkOutput, sigma_h_v
 from .recorder import INPUT_LAG_MS_MAX, input_flags
-from .timing import KIND_OF, SourceTiming, TimeAligner
+from .timing import KIND_OF, OutputPredictor, SourceTiming, TimeAligner
 
 log = logging.getLogger(__name__)
 
@@ -570,8 +570,9 @@ class App:
 
     def _warm_up(self) -> None:
         """Run a throwaway fusion core through a synthetic stationary alignment and a few
-        GNSS fixes, and build each output once, so that the first real alignment does not
-        stall the fusion loop for the one-off compilation and lazy loading (~0.2 s)."""
+        GNSS fixes, carry its solution over one IMU sample with an output predictor and
+        build each output once, so that the first real alignment and output instant do
+        not stall the fusion loop for the one-off compilation and lazy loading (~0.2 s)."""
         from dataclasses import replace as _replace
 
         from drivers.samples import GnssFix, ImuSample
@@ -592,13 +593,17 @@ class App:
             n = int((fc.alignment.static_s + WARMUP_EXTRA_S) / dt)
             for k in range(1, n + 1):
                 t = k * dt
-                core.push(ImuSample(t_device_s=t, t_rx_s=t, source="warmup/imu",
-                                    dtheta_b_rad=(0.0, 0.0, 0.0), dv_b_mps=(0.0, 0.0, -G0_MPS2 * dt),
-                                    dt_s=dt), t)
+                imu = ImuSample(t_device_s=t, t_rx_s=t, source="warmup/imu",
+                                dtheta_b_rad=(0.0, 0.0, 0.0), dv_b_mps=(0.0, 0.0, -G0_MPS2 * dt),
+                                dt_s=dt)
+                core.push(imu, t)
                 if k % int(1.0 / dt) == 0:
                     core.push(_replace(fix, t_device_s=t, t_valid_s=t), t)
             sol = core.solution()
             if sol is not None:
+                predictor = OutputPredictor()
+                predictor.add(sol.t_s + dt, imu)
+                sol = predictor.predict(sol)
                 out = MavlinkOutput(self.cfg.output, wall_clock=self.wall_clock)
                 out.frames(sol, out.stream_names, 0)
             log.info("warm-up: fusion core aligned and outputs built in %.2f s (mode %s)",

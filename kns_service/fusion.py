@@ -317,13 +317,13 @@ class FusionCore:
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
-        f = dv / dt
+        w, f = dth / dt, dv / dt
         fix = self._fix
         # moving: the IMU says so, or a fresh fix does (steady cruise looks still to an IMU)
         gnss_moving = (fix is not None and t_s - fix[0] <= a.reference_max_age_s
                        and np.hypot(*fix[1].v_ned_mps[:2]) > a.max_still_speed_mps)
-        moving = (gnss_moving or np.linalg.norm(dth / dt) > np.radians(a.max_rate_dps)
-                  or abs(np.linalg.norm(f) - G0_MPS2) > a.max_accel_dev_mps2)
+        moving = (gnss_moving or math.sqrt(w.dot(w)) > math.radians(a.max_rate_dps)  # |w|, |f|
+                  or abs(math.sqrt(f.dot(f)) - G0_MPS2) > a.max_accel_dev_mps2)
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)

@@ -176,7 +176,6 @@ class NavFilter:
         self._hist_i = 0
         self._hist_order_at = -1          # _hist_i at which _hist_order was found
         self._hist_order = None
-        self._batch_index = np.arange(B)
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
         # latest innovation test ratio per update name: (NIS / gate threshold (B,), t_s)
         self.test_ratios: dict[str, tuple[np.ndarray, float]] = {}
@@ -290,17 +289,13 @@ class NavFilter:
         dth, dv = self.compensate(dtheta_b_rad, dv_b_mps, dt_s)
         s = self.ins.step(dth, dv, dt_s)
         self.t_s += dt_s
-        i = self._hist_i % len(self._hist_t)
-        self._hist_t[i] = self.t_s
-        self._hist_v[i] = s.v_n_mps
-        self._hist_f[i] = self.ins.last_dv_sf_n / dt_s
-        self._hist_p[i, :, 0], self._hist_p[i, :, 1], self._hist_p[i, :, 2] = (
-            s.lat_rad, s.lon_rad, s.h_m)
-        self._hist_q[i] = s.q_nb
+        _record(self._hist_i % len(self._hist_t), self.t_s, float(dt_s), s.lat_rad, s.lon_rad,
+                s.h_m, s.v_n_mps, s.q_nb, self.ins.last_dv_sf_n,
+                np.ascontiguousarray(dth), np.ascontiguousarray(dv), self._hist_t,
+                self._hist_v, self._hist_f, self._hist_p, self._hist_q, self._acc_dth,
+                self._acc_dv)
         self._hist_i += 1
         self._acc_t += dt_s
-        self._acc_dth += dth
-        self._acc_dv += dv
         if self._acc_t >= self._cov_dt_s - 1e-9:
             self.propagate_covariance()
         return s
@@ -406,8 +401,9 @@ class NavFilter:
         lat, lon, h = np.empty(B), np.empty(B), np.empty(B)
         v_n, q_nb = np.empty((B, 3)), np.empty((B, 4))
         dq = np.empty((B, 4))
-        psi_max = _feed_back_nav(x, self._nav_starts, _rows(s.lat_rad, B), _rows(s.lon_rad, B),
-                                 _rows(s.h_m, B), _rows(s.v_n_mps, B, 3), _rows(s.q_nb, B, 4),
+        psi_max = _feed_back_nav(x, self._nav_starts, _as_batch(s.lat_rad, B),
+                                 _as_batch(s.lon_rad, B), _as_batch(s.h_m, B),
+                                 _as_batch(s.v_n_mps, B, 3), _as_batch(s.q_nb, B, 4),
                                  self._hist_p, self._hist_v, lat, lon, h, v_n, q_nb, dq)
         s.lat_rad, s.lon_rad, s.h_m, s.v_n_mps, s.q_nb = lat, lon, h, v_n, q_nb
         if psi_max > HISTORY_ATTITUDE_CORRECTION_RAD:
@@ -574,8 +570,26 @@ def _history_at(ht, ring, t, baseline, hist_v, hist_f, hist_q, with_q, v, a, f, 
         quat_normalize_rows(q, q)
 
 
-def _rows(a, B, width=None):
-    """``a`` as a contiguous float array (B,) or (B, width)."""
+@njit(cache=True, error_model="numpy")
+def _record(i, t_s, dt_s, lat, lon, h, v_n, q_nb, dv_sf_n, dth, dv, hist_t, hist_v, hist_f,
+            hist_p, hist_q, acc_dth, acc_dv):
+    """History entry i of the IMU interval just integrated: time, velocity, specific force
+    (the interval's specific-force increment / dt), position, attitude; and its increments
+    added to those accumulated for the next covariance propagation."""
+    hist_t[i] = t_s
+    for b in range(lat.shape[0]):
+        for c in range(3):
+            hist_v[i, b, c] = v_n[b, c]
+            hist_f[i, b, c] = dv_sf_n[b, c] / dt_s
+            acc_dth[b, c] += dth[b, c]
+            acc_dv[b, c] += dv[b, c]
+        hist_p[i, b, 0], hist_p[i, b, 1], hist_p[i, b, 2] = lat[b], lon[b], h[b]
+        for c in range(4):
+            hist_q[i, b, c] = q_nb[b, c]
+
+
+def _as_batch(a, B, width=None):
+    """``a`` as a contiguous float array (B,) or (B, width) (itself when it is one)."""
     a = np.ascontiguousarray(a, dtype=float)
     shape = (B,) if width is None else (B, width)
     return a if a.shape == shape else a.reshape(shape)

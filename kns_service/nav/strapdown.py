@@ -168,7 +168,7 @@ class Strapdown:
         self.coning = coning
         self.sculling = sculling
         self._shape = np.shape(self.state.lat_rad)
-        B = int(np.prod(self._shape))
+        self._B = B = int(np.prod(self._shape))
         self._prev_dth = np.zeros((B, 3))
         self._prev_dv = np.zeros((B, 3))
         self._prev_dpos = np.zeros((B, 2))     # last step's (lat, h) change, for mid-interval
@@ -183,14 +183,10 @@ class Strapdown:
     def step(self, dtheta_b_rad, dv_b_mps, dt_s) -> NavState:
         """Advance the state by one IMU interval of ``dt_s`` seconds with increments
         ``dtheta_b_rad`` (rad) and ``dv_b_mps`` (m/s) in the body frame."""
-        s, shp = self.state, self._shape
-        B = self._prev_dth.shape[0]
+        s, shp, B = self.state, self._shape, self._B
         # the new state in new arrays: whoever holds the previous one keeps it unchanged
-        lat = np.array(s.lat_rad, dtype=float).reshape(B)
-        lon = np.array(s.lon_rad, dtype=float).reshape(B)
-        h = np.array(s.h_m, dtype=float).reshape(B)
-        v = np.array(s.v_n_mps, dtype=float).reshape(B, 3)
-        q = np.array(s.q_nb, dtype=float).reshape(B, 4)
+        lat, lon, h = _copy(s.lat_rad, (B,)), _copy(s.lon_rad, (B,)), _copy(s.h_m, (B,))
+        v, q = _copy(s.v_n_mps, (B, 3)), _copy(s.q_nb, (B, 4))
         dth = _per_realization(dtheta_b_rad, shp, B)
         dv = _per_realization(dv_b_mps, shp, B)
         dv_sf = np.empty((B, 3))
@@ -198,10 +194,20 @@ class Strapdown:
                    self._prev_dpos, self._prev_dvn, self._has_prev, self.coning,
                    self.sculling, dv_sf)
         self._has_prev = True
-        self.last_dv_sf_n = dv_sf.reshape(shp + (3,))
-        self.state = NavState(lat.reshape(shp), lon.reshape(shp), h.reshape(shp),
-                              v.reshape(shp + (3,)), q.reshape(shp + (4,)))
+        if shp == (B,):                     # a batch (the filter's): the kernel's shapes
+            self.last_dv_sf_n = dv_sf
+            self.state = NavState(lat, lon, h, v, q)
+        else:
+            self.last_dv_sf_n = dv_sf.reshape(shp + (3,))
+            self.state = NavState(lat.reshape(shp), lon.reshape(shp), h.reshape(shp),
+                                  v.reshape(shp + (3,)), q.reshape(shp + (4,)))
         return self.state
+
+
+def _copy(a, shape):
+    """A float copy of ``a`` in ``shape``."""
+    out = np.array(a, dtype=float)
+    return out if out.shape == shape else out.reshape(shape)
 
 
 def _per_realization(vec, shape, B):
@@ -210,7 +216,8 @@ def _per_realization(vec, shape, B):
     a = np.asarray(vec, dtype=float)
     if a.shape != shape + (3,):
         a = np.broadcast_to(a, shape + (3,))
-    return np.ascontiguousarray(a).reshape(B, 3)
+    a = np.ascontiguousarray(a)
+    return a if a.shape == (B, 3) else a.reshape(B, 3)
 
 
 def body_rotation_vector(dtheta_b_rad, dtheta_prev_b_rad=None):
