@@ -76,6 +76,9 @@ FUSION_SLICE_S = 0.02            # the fusion loop yields to the event loop afte
 WARMUP_POSITION = (0.8, 0.7, 100.0)
 WARMUP_STATIC_S = 1.0            # the warm-up's levelling window (s)
 WARMUP_EXTRA_S = 3.0             # warm-up runs this long past the static alignment (s)
+# sources whose silence is not a navigation source lost: TIMESYNC (ArduPilot's is not
+# periodic: it only answers ours), the autopilot's attitude (used to align, not fused)
+NOT_NAVIGATION_SOURCES = ("/TIMESYNC", "/ATTITUDE")
 NOTICE_LOG_LEVEL = {"error": logging.ERROR, "critical": logging.CRITICAL,
                     "warning": logging.WARNING}
 
@@ -795,6 +798,8 @@ class App:
                           "pings withheld", stalled, h.watchdog_stall_s)
             counts = self.pipeline.codec_counts()
             for source, event in self.loss.update(counts, now):
+                if source.endswith(NOT_NAVIGATION_SOURCES):
+                    continue                     # its pace is not the vehicle's navigation
                 text = f"KNS source {source} {'lost' if event == 'lost' else 'back'}"
                 (log.warning if event == "lost" else log.info)("%s", text)
                 self.pipeline.statustext(text, "warning" if event == "lost" else "info", now)

@@ -48,6 +48,9 @@ PX4_ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "MOCAP")
 DEFAULT_GNSS_RATE_HZ = 5.0
 DEFAULT_RVS_RATE_HZ = 10.0
 DEFAULT_ATTITUDE_RATE_HZ = 10.0
+# what is asked when the IMU message asked for is refused, in this order (RAW_IMU: ArduPilot's
+# mg and mrad/s, the default raw_imu scale)
+IMU_FALLBACK = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU")
 ORIGIN_MATCH_E7 = 2                     # echoed origin within 2e-7 deg (~2 cm): confirmed
 ORIGIN_MATCH_MM = 10                    # and altitude within 10 mm
 
@@ -58,6 +61,8 @@ class Profile:
     ``output.odometry_frame``/``output.estimator_type`` (None: any); ``gps_input``:
     whether it ingests GPS_INPUT; ``defaults``: ``[output]`` values for keys left out;
     ``set_origin``: whether the origin is sent by default (when KNS is not its GPS);
+    ``timesync_stream``: whether TIMESYNC can be asked for as a stream (ArduPilot answers
+    our TIMESYNC requests but has no periodic TIMESYNC: asking for one is refused);
     ``why``: the reason given in a config error."""
 
     frames: tuple[str, ...] | None = None
@@ -66,6 +71,7 @@ class Profile:
     mavlink2: bool = False
     defaults: dict = field(default_factory=dict)
     set_origin: bool = False
+    timesync_stream: bool = True
     why: dict = field(default_factory=dict)
 
 
@@ -75,7 +81,7 @@ PROFILES = {
         frames=("LOCAL_FRD",), gps_input=True, mavlink2=True,
         defaults={"odometry_frame": "LOCAL_FRD", "odometry_rate_hz": 30.0,
                   "estimator_status_rate_hz": 1.0},
-        set_origin=True,
+        set_origin=True, timesync_stream=False,
         why={"frame": "ArduPilot takes ODOMETRY only with frame_id MAV_FRAME_LOCAL_FRD and "
                       "child BODY_FRD and drops other frames silently"}),
     "px4": Profile(
@@ -115,7 +121,8 @@ class StreamRatesConfig:
                                   doc="SYSTEM_TIME (its time_boot_ms going back = a reboot)")
     timesync_hz: float | None = param(None, min=0.0, max=50.0, unit="Hz",
                                       doc="TIMESYNC from the autopilot; default: 1 with "
-                                          "timing.timesync, else 0")
+                                          "timing.timesync, else 0; 0 for ardupilot (it "
+                                          "has no periodic TIMESYNC, only answers ours)")
 
 
 @dataclass(frozen=True)
@@ -154,7 +161,9 @@ class AutopilotConfig:
     set_origin: bool | None = param(None, doc="send SET_GPS_GLOBAL_ORIGIN and home once our "
                                               "position is valid; default: true for "
                                               "ardupilot without GPS_INPUT, else false")
-    set_home: bool = param(True, doc="with the origin, MAV_CMD_DO_SET_HOME at the same point")
+    set_home: bool = param(False, doc="with the origin, MAV_CMD_DO_SET_HOME at the same point "
+                                      "(ArduPilot then keeps that home: arming no longer "
+                                      "resets it, RTL goes there)")
 
     def origin_wanted(self, gps_input_rate_hz: float) -> bool:
         """Whether the origin is sent: ``set_origin``, else the profile's default (ArduPilot
@@ -226,7 +235,8 @@ def stream_plan(ap: AutopilotConfig, fc_kinds, imu_rate_hz: float,
                "notice"),
               ("SYSTEM_TIME", s.system_time_hz, 0.0, "notice"),
               ("TIMESYNC", s.timesync_hz if s.timesync_hz is not None else
-               (1.0 if timesync else 0.0), 0.0, "notice")]
+               (1.0 if timesync and PROFILES[ap.profile].timesync_stream else 0.0), 0.0,
+               "notice")]
     return [StreamSpec(name, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"), hz, nav_min, sev)
             for name, hz, nav_min, sev in wanted if hz > 0.0]
 
@@ -305,6 +315,7 @@ class AutopilotCounters:
     origin_sent: int = 0              # SET_GPS_GLOBAL_ORIGIN frames
     origin_confirmed: int = 0
     origin_adopted: int = 0           # the autopilot's own origin taken for ODOMETRY
+    imu_fallbacks: int = 0            # refused IMU streams replaced by the next message
     origin_mismatch: int = 0          # GPS_GLOBAL_ORIGIN echoes not ours
     bad_messages: int = 0             # messages whose handling failed (counted by the daemon)
 
@@ -433,7 +444,27 @@ class AutopilotLink:
         if st is not None:
             st.state = "refused"
         severity = st.spec.severity if st is not None else head.refused_severity
-        self._notice(severity, f"KNS: {head.label} refused ({result.removeprefix('MAV_RESULT_')})")
+        fallback = self._imu_fallback(st)
+        self._notice("warning" if fallback else severity,
+                     f"KNS: {head.label} refused ({result.removeprefix('MAV_RESULT_')})"
+                     + (f"; asking {fallback.spec.name} instead" if fallback else ""))
+
+    def _imu_fallback(self, st: StreamState | None) -> StreamState | None:
+        """A refused IMU stream (HIGHRES_IMU exists only on boards with more than 1 MB of
+        flash) is replaced by the next of IMU_FALLBACK, asked at the same rate; None when
+        ``st`` is no IMU stream or none is left."""
+        if st is None or st.spec.name not in IMU_FALLBACK or st.spec.nav_min_hz <= 0.0:
+            return None
+        asked = {s.spec.name for s in self.streams}
+        nxt = next((n for n in IMU_FALLBACK[IMU_FALLBACK.index(st.spec.name) + 1:]
+                    if n not in asked), None)
+        if nxt is None:
+            return None
+        new = StreamState(replace(st.spec, name=nxt, msg_id=getattr(mavlink, f"MAVLINK_MSG_ID_{nxt}")))
+        self.streams[self.streams.index(st)] = new
+        self._queue.appendleft(self._interval_command(new))
+        self.counters.imu_fallbacks += 1
+        return new
 
     def origin_pending(self, t_s: float) -> bool:
         """Whether the ODOMETRY frame is to wait at ``t_s`` (monotonic s) for the

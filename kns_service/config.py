@@ -201,9 +201,11 @@ class TimingConfig:
     late_drop_s: float = param(0.5, min=0.0, max=10.0, unit="s",
                                doc="a sample later than this (monotonic s) behind the fusion "
                                    "core is dropped; less late ones are fused at the core's time")
-    late_fuse_max_s: float = param(0.1, min=0.0, max=10.0, unit="s",
-                                   doc="an aiding sample further than this (fusion-timeline s) "
-                                       "behind the core is dropped too, not fused misplaced")
+    late_fuse_max_s: float = param(0.5, min=0.0, max=2.5, unit="s",
+                                   doc="an aiding sample behind the core is fused at its own "
+                                       "time (the INS history holds 3 s) up to this late "
+                                       "(fusion-timeline s; ArduPilot relays GPS_RAW_INT up to "
+                                       "0.2 s after it stamped it), else dropped")
     max_pending: int = param(20000, min=100, max=1000000,
                              doc="samples held in the reorder window at most")
     clock_fit_tau_s: float = param(30.0, min=1.0, max=3600.0, unit="s",
@@ -451,6 +453,13 @@ def _cross_check(f: _ConfigFile) -> None:
                               f"({', '.join(sorted(names))}), got {out.link!r}")
         if match[0].protocol != "mavlink":
             raise ConfigError(f"config key 'output.link': input {out.link!r} is not a mavlink link")
+    link = out.link or (fc[0] if fc else None)
+    if (f.autopilot.profile == "ardupilot" and out.gps_input_rate_hz > 0 and link
+            and "gnss" in next(i for i in f.input if i.name == link).fused_kinds):
+        raise ConfigError(f"config key 'output.gps_input_rate_hz': with GPS1_TYPE=14 the "
+                          f"autopilot's GPS_RAW_INT is KNS's own GPS_INPUT, fused again by input "
+                          f"{link!r}: set gps_input_rate_hz = 0, or that input's kinds without "
+                          f"'gnss' (KNS then needs its own receiver)")
     if out.origin is not None:
         lat, lon, _ = out.origin
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):

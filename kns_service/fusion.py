@@ -49,8 +49,12 @@ class AlignmentConfig:
 
     static_s: float = param(30.0, min=1.0, max=600.0, unit="s",
                             doc="stationary levelling window")
-    heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss"),
-                                doc="gnss = in motion, from GNSS velocity at acquisition")
+    heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss", "autopilot"),
+                                doc="gnss = in motion, from GNSS velocity at acquisition; "
+                                    "autopilot = the autopilot's yaw (ATTITUDE: its compass) "
+                                    "at the moment of alignment, with "
+                                    "autopilot_heading_sigma_deg (from GNSS velocity in "
+                                    "motion when there is none)")
     heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg",
                                doc="initial heading when heading_source = config")
     heading_sigma_deg: float = param(3.0, min=0.01, max=180.0, unit="deg")
@@ -209,7 +213,9 @@ class FusionCore:
 
     # --- the input gate -------------------------------------------------------------
     def push(self, sample, t_valid_s: float) -> None:
-        """One sample at its valid time on the fusion timeline (non-decreasing)."""
+        """One sample at its valid time on the fusion timeline: IMU samples in increasing
+        time, an aiding sample possibly behind the last IMU sample (a late arrival: its
+        measurement model reads the INS history at its time)."""
         if isinstance(sample, ImuSample):
             self._push_imu(sample, t_valid_s)
         else:
@@ -324,7 +330,7 @@ class FusionCore:
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
-            if a.in_motion == "autopilot":
+            if a.in_motion == "autopilot" and gnss_moving:       # not on IMU noise alone
                 self._align_in_motion(t_s)
             return
         w = self._align
@@ -334,14 +340,20 @@ class FusionCore:
         if w.t_sum >= a.static_s and self._position0 is not None:
             self._start(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
 
+    def _fresh_reference(self, t_s: float) -> AttitudeReference | None:
+        """The autopilot's latest attitude if at most reference_max_age_s old, else None."""
+        ref = self._reference
+        if ref is None or t_s - ref[0] > self.cfg.alignment.reference_max_age_s:
+            return None
+        return ref[1]
+
     def _align_in_motion(self, t_s: float) -> None:
         """Align at once from the autopilot's attitude and a GNSS fix, both fresh: the
         vehicle is moving (no stillness to level in)."""
-        ref, fix, a = self._reference, self._fix, self.cfg.alignment
-        if (ref is None or fix is None or t_s - ref[0] > a.reference_max_age_s
-                or t_s - fix[0] > a.reference_max_age_s):
+        r, fix, a = self._fresh_reference(t_s), self._fix, self.cfg.alignment
+        if r is None or fix is None or t_s - fix[0] > a.reference_max_age_s:
             return
-        r, f = ref[1], fix[1]
+        f = fix[1]
         v = f.v_ned_mps
         self._position0 = (f.lat_rad, f.lon_rad, f.h_m)
         self._start(None, None, t_s, attitude=(r.roll_rad, r.pitch_rad, r.yaw_rad),
@@ -356,20 +368,30 @@ class FusionCore:
         if attitude is not None:
             roll, pitch, yaw = attitude
             how = "in motion: the autopilot's attitude, a GNSS fix's position and velocity"
+            heading_unknown = False
             fcfg = replace(fcfg, initial=replace(
                 fcfg.initial, tilt_rad=np.radians(a.autopilot_tilt_sigma_deg),
                 heading_rad=np.radians(a.autopilot_heading_sigma_deg)))
         else:
             roll, pitch = level(f_b)
-            if a.heading_source == "gyrocompass":
-                yaw, how = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading"
-            elif a.heading_source == "config":
+            source, ref = a.heading_source, self._fresh_reference(t_s)
+            if source == "autopilot" and ref is None:
+                source = "gnss"                     # no attitude from it now: in motion
+            sigma = np.pi
+            if source == "gyrocompass":
+                yaw, how, sigma = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading", None
+            elif source == "config":
                 yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
+                sigma = np.radians(a.heading_sigma_deg)
+            elif source == "autopilot":
+                yaw = ref.yaw_rad
+                how = f"levelled, the autopilot's heading {np.degrees(yaw) % 360.0:.1f} deg"
+                sigma = np.radians(a.autopilot_heading_sigma_deg)
             else:
                 yaw, how = 0.0, "levelled, heading from GNSS velocity in motion"
-            if a.heading_source != "gyrocompass":
-                sigma = np.pi if a.heading_source == "gnss" else np.radians(a.heading_sigma_deg)
+            if sigma is not None:
                 fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
+            heading_unknown = source == "gnss"
         lat, lon, h = self._position0
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
                         euler_to_quat(np.array([[roll, pitch, yaw]])))
@@ -382,8 +404,7 @@ class FusionCore:
                 self.filter.ins.state.q_nb = euler_to_quat(np.array([[roll, pitch, yaw]]))
         if attitude is None:
             self.filter.couple_tilt_to_accel_bias()
-        self.gnss = GnssControl(fcfg, 1, heading_unknown=attitude is None
-                                and a.heading_source == "gnss")
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown)
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)

@@ -26,8 +26,9 @@ Reorder window
 --------------
 Samples wait in a heap keyed by their fusion time and are released once the newest primary
 IMU sample is ``reorder_window_s`` (monotonic) ahead of them. A sample arriving behind the
-core is fused at the core's time if it is less than ``late_drop_s`` late, else dropped;
-both are counted.
+core keeps its own time (the measurement models read the INS history at it) when it is
+less than ``late_fuse_max_s`` (fusion s) and ``late_drop_s`` (monotonic) late, else it is
+dropped; both are counted.
 
 Everything here is pure computation on the times handed in (no clock reads), so the live
 daemon and ``kns replay`` make the same decisions from the same input.
@@ -257,6 +258,7 @@ class TimeAligner:
         self._last_primary_dev: tuple[float, float] | None = None   # (device, rx) s, kept
         self._primary_restarts = 0              # its domain's restarts at the last IMU sample
         self._heap: list = []
+        self._late: list = []                   # (fusion s, sample) behind the core, to release
         self._seq = 0
         self.predictor = OutputPredictor()
         self.counters = {"released": 0, "late_fused": 0, "late_dropped": 0, "no_timeline": 0,
@@ -331,10 +333,10 @@ class TimeAligner:
             t = self.mono_to_fusion(dom.to_mono(sample.t_device_s))
         t -= src.latency_s[kind]
         if t < self.t_core_s:
+            # an aiding sample behind the core keeps its own time: every measurement model
+            # reads the INS history at it (3 s are kept). Beyond late_fuse_max_s of fusion
+            # time, or late_drop_s monotonic, it is dropped
             late_mono_s = (self.t_core_s - t) * p.rate
-            # fused at the core's time, a measurement would be misplaced by its lateness
-            # (in a turn a GNSS velocity 0.2 s off is 1 m/s off): beyond late_fuse_max_s
-            # of fusion time it is dropped as well
             if late_mono_s > self.cfg.late_drop_s or self.t_core_s - t > self.cfg.late_fuse_max_s:
                 self.counters["late_dropped"] += 1
                 self._warn_once(f"late:{sample.source}", "%s: sample %.3f s (monotonic) behind "
@@ -342,7 +344,8 @@ class TimeAligner:
                                 sample.source, late_mono_s)
                 return "late_dropped"
             self.counters["late_fused"] += 1
-            t = self.t_core_s
+            self._late.append((t, sample))
+            return "queued"
         self._push(t, sample)
         return "queued"
 
@@ -387,7 +390,8 @@ class TimeAligner:
         heapq.heappush(self._heap, (t, self._seq, sample))
 
     def release(self, hold_aiding: bool = False) -> list[tuple[float, object]]:
-        """Samples due for the fusion core, (fusion time, sample) in non-decreasing time.
+        """Samples due for the fusion core, (fusion time, sample) in non-decreasing time,
+        after the late ones (behind the core, at their own times: aiding only).
 
         ``hold_aiding``: an aiding sample at the head of the queue waits (and everything
         after it) unless it is overdue by ``aiding_defer_s``; the daemon releases aiding
@@ -412,6 +416,11 @@ class TimeAligner:
             self.t_core_s = out[-1][0]
             self.counters["released"] += len(out)
             self.predictor.released(self.t_core_s)
+        if self._late:
+            # the late ones first: at their own (earlier) times, behind the core
+            out = self._late + out
+            self.counters["released"] += len(self._late)
+            self._late = []
         return out
 
     @property

@@ -151,6 +151,7 @@ class MavlinkCodec:
         self._last_frame: dict[tuple[int, int], bytes] = {}
         self._signature_ts: dict[tuple[int, int, int], int] = {}
         self._last_t_device_s: dict[str, float] = {}
+        self._last_fix_t_s: dict[str, float] = {}
         self.frames_admitted = 0
         self._own_system: int | None = None
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float, list[Sample]], None]] = {
@@ -281,7 +282,22 @@ class MavlinkCodec:
             True,
         )
 
+    def _repeated_fix(self, src: str, t_dev_s: float, fix_type: int) -> bool:
+        """Whether a fix of ``src`` carries the time stamp of its previous one: the autopilot
+        sent the same fix again (ArduPilot does when its stream phase slips), counted as a
+        duplicate -- not a frozen receiver. Epochs without a fix (often stamped 0) are left
+        to the fix-type check."""
+        if fix_type < mavlink.GPS_FIX_TYPE_2D_FIX or t_dev_s <= 0.0:
+            return False
+        if self._last_fix_t_s.get(src) == t_dev_s:
+            self.counters.reject(src, Reason.DUPLICATE)
+            return True
+        self._last_fix_t_s[src] = t_dev_s
+        return False
+
     def _gps_input(self, m, t_rx: float, out: list[Sample]) -> None:
+        if self._repeated_fix(f"{self.source}/GPS_INPUT:{m.gps_id}", m.time_usec / 1e6, m.fix_type):
+            return
         ignore = m.ignore_flags
         h_msl = None if ignore & mavlink.GPS_INPUT_IGNORE_FLAG_ALT else m.alt
         if ignore & mavlink.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ:
@@ -316,6 +332,8 @@ class MavlinkCodec:
             speed, course = m.vel / 100.0, math.radians(0.0 if m.cog == _U16_UNKNOWN else m.cog / 100.0)
             v_ned = (speed * math.cos(course), speed * math.sin(course), None)
         t_dev = m.time_usec / 1e6
+        if self._repeated_fix(f"{self.source}/{m.get_type()}", t_dev, m.fix_type):
+            return
         fix = GnssFix(
             t_device_s=t_dev,
             t_rx_s=t_rx,

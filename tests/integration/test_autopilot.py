@@ -194,7 +194,7 @@ class _UdpPeer(asyncio.DatagramProtocol):
 
 
 def daemon_config(url: str, *, kinds: str, imu_rate_hz: float = 100.0, output: str = "",
-                  autopilot: str = "", fusion: str = "") -> str:
+                  autopilot: str = "", fusion: str = "", alignment: str = "") -> str:
     # the INS needs an IMU input: a silent KNS IMU when the FC link does not provide it
     imu = "" if "imu" in kinds else f"""
 [[input]]
@@ -219,6 +219,7 @@ imu_rate_hz = {imu_rate_hz}
 [fusion.alignment]
 static_s = 1.0
 heading_source = "config"
+{alignment}
 
 [timing]
 reorder_window_s = 0.02
@@ -469,9 +470,8 @@ def test_ardupilot_profile_origin_once_frames_and_messages():
         assert o.target_system == 1
         assert (o.latitude, o.longitude, o.altitude) == (round(math.degrees(lat) * 1e7),
                                                          round(math.degrees(lon) * 1e7), round(h * 1e3))
-    homes = [m for m in fc.messages("COMMAND_INT") if m.command == G.MAV_CMD_DO_SET_HOME]
-    assert len(homes) == 2 and all((m.x, m.y) == (origins[0].latitude, origins[0].longitude)
-                                   and m.frame == G.MAV_FRAME_GLOBAL and m.param1 == 0 for m in homes)
+    # no home by default: ArduPilot would keep it (arming no longer resets it, RTL goes there)
+    assert [m for m in fc.messages("COMMAND_INT") if m.command == G.MAV_CMD_DO_SET_HOME] == []
     assert stats["counters"]["origin_confirmed"] == 2 and stats["counters"]["origin_mismatch"] == 0
     # ODOMETRY as ArduPilot takes it: LOCAL_FRD / BODY_FRD, at the profile's default 30 Hz
     odo = fc.messages("ODOMETRY")
@@ -485,7 +485,7 @@ def test_ardupilot_profile_origin_once_frames_and_messages():
                                  math.radians(origins[0].longitude * 1e-7), h))
     assert abs(odo[-1].x - n) < 0.5 and abs(odo[-1].y - e) < 0.5
     # the profile's message set: no GPS_INPUT (rate 0 here), ESTIMATOR_STATUS at 1 Hz
-    assert _message_types(fc) == {"HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "TIMESYNC", "STATUSTEXT",
+    assert _message_types(fc) == {"HEARTBEAT", "COMMAND_LONG", "TIMESYNC", "STATUSTEXT",
                                   "SET_GPS_GLOBAL_ORIGIN", "ODOMETRY", "GLOBAL_POSITION_INT",
                                   "ESTIMATOR_STATUS"}
     hb = fc.messages("HEARTBEAT")[-1]
@@ -496,8 +496,10 @@ def test_ardupilot_profile_origin_once_frames_and_messages():
 def test_ardupilot_as_gps_sends_gps_input_and_no_origin():
     fc = ScriptedFC(speedup=SPEEDUP, gnss=lambda dev_s: True)
 
-    def cfg(url):
-        return _flying_config(url, "ardupilot", output="gps_input_rate_hz = 5.0")
+    def cfg(url):       # GPS1_TYPE=14: the autopilot's GPS is ours, not fused back
+        return daemon_config(url, kinds='["imu"]', imu_rate_hz=IMU_HZ, output="gps_input_rate_hz = 5.0",
+                             autopilot='profile = "ardupilot"',
+                             alignment=f"position = [{LAT_DEG}, {LON_DEG}, {H_M}]")
 
     async def main():
         async with conversation(fc, cfg) as app:
@@ -623,8 +625,7 @@ def test_emulator_plays_the_flight_controller_refusal_and_reboot(tmp_path):
     after = {r["message"]: r["result"] for r in reqs if r["t_s"] is not None and r["t_s"] > t_reboot}
     expected = {"HIGHRES_IMU": "MAV_RESULT_ACCEPTED", "DISTANCE_SENSOR": "MAV_RESULT_DENIED",
                 "OPTICAL_FLOW": "MAV_RESULT_ACCEPTED", "ATTITUDE": "MAV_RESULT_ACCEPTED",
-                "SYSTEM_TIME": "MAV_RESULT_ACCEPTED",
-                "TIMESYNC": "MAV_RESULT_ACCEPTED"}
+                "SYSTEM_TIME": "MAV_RESULT_ACCEPTED"}      # no TIMESYNC stream of ArduPilot
     assert before == expected and after == expected
     origins = [c for c in report["commands"] if c.get("message") == "SET_GPS_GLOBAL_ORIGIN"]
     assert len(origins) == 2 and origins[0]["lat_e7"] == origins[1]["lat_e7"]

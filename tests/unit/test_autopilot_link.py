@@ -34,6 +34,8 @@ def cfg_of(autopilot: str = "", output: str = ""):
     ("px4", 'estimator_type = "LIDAR"', "output.estimator_type", "got 'LIDAR'"),
     ("px4", 'estimator_type = "AUTOPILOT"', "output.estimator_type", "got 'AUTOPILOT'"),
     ("px4", "gps_input_rate_hz = 5.0", "output.gps_input_rate_hz", "PX4 does not ingest GPS_INPUT; expected 0"),
+    # the FC link fuses 'gnss': with GPS1_TYPE=14 that is our own GPS_INPUT coming back
+    ("ardupilot", "gps_input_rate_hz = 5.0", "output.gps_input_rate_hz", "KNS's own GPS_INPUT, fused again"),
 ])
 def test_profile_rejects_what_its_autopilot_would_drop(profile, output, key, expected):
     with pytest.raises(ConfigError) as exc:
@@ -193,8 +195,29 @@ def test_refusal_low_rate_and_reboot_by_boot_time():
     assert cmd.param1 == G.MAVLINK_MSG_ID_HIGHRES_IMU and cmd.confirmation == 0
 
 
+def test_a_refused_imu_message_falls_back_to_the_next():
+    # GIVEN a board without HIGHRES_IMU (ArduPilot builds it only above 1 MB of flash)
+    link, notices = make_link(streams=("imu",))
+    fc = Fc()
+    link.on_message(fc.heartbeat(), 0.0)
+    no_origin_yet(link, fc, 0.0)
+    asked = []
+    for t in (0.1, 0.2, 0.3):
+        (cmd,) = decode(link.poll(t))
+        asked.append((int(cmd.param1), cmd.param2))
+        link.on_message(fc.ack(cmd.command, G.MAV_RESULT_UNSUPPORTED), t + 0.01)
+    # THEN it asks RAW_IMU, then SCALED_IMU, at the same rate, and says so; the last refusal
+    # is an error (no IMU from the autopilot)
+    assert asked == [(G.MAVLINK_MSG_ID_HIGHRES_IMU, 1e4), (G.MAVLINK_MSG_ID_RAW_IMU, 1e4),
+                     (G.MAVLINK_MSG_ID_SCALED_IMU, 1e4)]
+    assert [st.spec.name for st in link.streams][0] == "SCALED_IMU"
+    assert link.counters.imu_fallbacks == 2
+    assert ("warning", "KNS: HIGHRES_IMU at 100 Hz refused (UNSUPPORTED); asking RAW_IMU instead") in notices
+    assert notices[-1] == ("error", "KNS: SCALED_IMU at 100 Hz refused (UNSUPPORTED)")
+
+
 def test_origin_once_then_after_reboot_and_echo_confirms():
-    link, notices = make_link(streams=())
+    link, notices = make_link(streams=(), set_home=True)      # home only when asked (default off)
     fc = Fc()
     link.on_message(fc.heartbeat(), 0.0)
     no_origin_yet(link, fc, 0.05)

@@ -127,16 +127,18 @@ def test_reorder_window_sorts_late_arrivals_and_counts_the_too_late():
         if k == 50:
             # the FC-domain fix of 0.03 s ago (same clock as the IMU) arrives now: in time
             al.add("fc", _fix(10.0 + 0.47, 10.0 + 0.5 + 2e-4, source="fc/GPS_INPUT:0"))
-            # and one 0.1 s behind the core: fused at the core's time
+            # and one 0.1 s behind the core: fused at its own time (the INS history has it)
             al.add("fc", _fix(10.0 + 0.36, 10.0 + 0.5 + 3e-4, source="fc/GPS_INPUT:0"))
             # and one far too late: dropped
             al.add("fc", _fix(10.0 + 0.1, 10.0 + 0.5 + 4e-4, source="fc/GPS_INPUT:0"))
         out += al.release()
-    times = [t for t, _ in out]
-    assert all(b >= a for a, b in zip(times, times[1:]))
-    fixes = [t for t, s in out if isinstance(s, GnssFix)]
-    assert fixes[0] == pytest.approx(10.44, abs=1e-9)      # clamped to the core's time
-    assert fixes[1] == pytest.approx(10.47, abs=1e-9)      # in order, at its own time
+    imu_times = [t for t, s in out if isinstance(s, ImuSample)]
+    assert all(b > a for a, b in zip(imu_times, imu_times[1:]))
+    fixes = [(t, k) for k, (t, s) in enumerate(out) if isinstance(s, GnssFix)]
+    (t_late, k_late), (t_ok, _) = fixes
+    assert t_late == pytest.approx(10.36, abs=1e-9)       # its own time, behind the core ...
+    assert out[k_late - 1][0] > t_late                     # ... released after the core passed it
+    assert t_ok == pytest.approx(10.47, abs=1e-9)          # in order, at its own time
     assert al.counters["late_fused"] == 1 and al.counters["late_dropped"] == 1
     assert al.predictor.pending == al.pending <= 6
 
