@@ -23,13 +23,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import socket
 import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
 
 from .autopilot import AutopilotConfig, apply_profile
-from .configschema import ConfigError, build, param
+from .configschema import (ConfigError, build, build_file, load_toml, merge_tables, param,
+                           parse_toml, read_toml, shipped_names, shipped_or_path)
 from .fusion import FusionConfig
 
 PROTOCOLS = ("mavlink", "kns-frames", "ubx", "nmea")
@@ -315,7 +318,8 @@ class LoggingConfig:
 class _ConfigFile:
     """The top-level tables of the file."""
 
-    input: tuple[InputConfig, ...] = param(doc="[[input]] tables, one per link")
+    input: tuple[InputConfig, ...] = param(default_factory=tuple,
+                                           doc="[[input]] tables, one per link (at least one)")
     fusion: FusionConfig = param(default_factory=FusionConfig)
     timing: TimingConfig = param(default_factory=TimingConfig)
     output: OutputConfig = param(default_factory=OutputConfig)
@@ -357,6 +361,13 @@ class DaemonConfig:
         return next((i.name for i in self.inputs if i.fc), None)
 
 
+def split_url(url: str) -> tuple[str, str, int]:
+    """(scheme, host or device path, port or baud) of an input URL (checked by the load)."""
+    scheme, _, rest = url.partition(":")
+    where, _, number = rest.rpartition(":")
+    return scheme, (where if scheme == "serial" else where.strip("[]")), int(number)
+
+
 def _check_url(url: str, key: str) -> None:
     scheme, _, rest = url.partition(":")
     where, _, number = rest.rpartition(":")
@@ -370,8 +381,10 @@ def _check_url(url: str, key: str) -> None:
 def _cross_check(f: _ConfigFile) -> None:
     """Relations between keys that no single declaration can express."""
     if not f.input:
-        raise ConfigError("config key 'input': expected at least one [[input]] table")
+        raise ConfigError("config key 'input': expected at least one [[input]] table (a link: "
+                          "name, url, protocol), got none")
     names: set[str] = set()
+    devices: dict[str, int] = {}
     fc = []
     for k, i in enumerate(f.input):
         base = f"input[{k}]"
@@ -382,6 +395,13 @@ def _cross_check(f: _ConfigFile) -> None:
             raise ConfigError(f"config key '{base}.name': duplicate input name {i.name!r}")
         names.add(i.name)
         _check_url(i.url, f"{base}.url")
+        scheme, where, _ = split_url(i.url)
+        if scheme == "serial":
+            device = os.path.normpath(where)
+            if device in devices:
+                raise ConfigError(f"config key '{base}.url': serial device {where} is already "
+                                  f"used by input[{devices[device]}]; one device, one input")
+            devices[device] = k
         bad = [x for x in i.fused_kinds if x not in PROTOCOL_KINDS[i.protocol]]
         if bad:
             raise ConfigError(f"config key '{base}.kinds': protocol {i.protocol!r} provides only "
@@ -419,10 +439,37 @@ def _cross_check(f: _ConfigFile) -> None:
                               f"lon_deg in [-180, 180], h_m], got {list(out.origin)}")
 
 
+def imu_profile_names() -> list[str]:
+    """Names of the shipped IMU profiles (config/imu_profiles/*.toml)."""
+    return shipped_names("imu_profiles")
+
+
+def with_imu_profile(fusion: dict, key: str = "fusion.imu_profile") -> dict:
+    """A FusionConfig table (``[fusion]``) with the IMU profile its ``imu_profile`` key
+    names (a shipped name or a TOML file of FusionConfig keys) merged under it: the
+    table's own keys override the profile's. ``key`` names that key in errors."""
+    if "imu_profile" not in fusion:
+        return fusion
+    fusion = dict(fusion)
+    name = fusion.pop("imu_profile")
+    if not isinstance(name, str):
+        raise ConfigError(f"config key '{key}': expected a profile name "
+                          f"({', '.join(imu_profile_names())}) or a TOML file, got {name!r}")
+    try:
+        path = shipped_or_path(name, "imu_profiles", "IMU profile")
+        profile = load_toml(path)
+        build_file(FusionConfig, path, profile)        # its own faults, naming the profile
+    except ConfigError as exc:
+        raise ConfigError(f"config key '{key}': {exc}") from None
+    return merge_tables(profile, fusion)
+
+
 def parse_config(data: dict, *, text: str = "", source: str = "") -> DaemonConfig:
     """DaemonConfig from a parsed TOML table; ConfigError naming the key on any fault."""
     if not isinstance(data, dict):
         raise ConfigError("config: expected a TOML table")
+    if isinstance(data.get("fusion"), dict):
+        data = {**data, "fusion": with_imu_profile(data["fusion"])}
     f = build(_ConfigFile, data)
     _cross_check(f)
     explicit = set(data.get("output", {}))
@@ -435,24 +482,67 @@ def parse_config(data: dict, *, text: str = "", source: str = "") -> DaemonConfi
 
 
 def parse_config_text(text: str, source: str = "<text>") -> DaemonConfig:
-    """DaemonConfig from TOML text."""
-    import tomllib
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: TOML syntax error: {exc}") from exc
-    return parse_config(data, text=text, source=source)
+    """DaemonConfig from TOML text; every ConfigError starts with ``source``."""
+    return _parse_named(parse_toml(text, source), text, source)
 
 
-def load_config(path) -> DaemonConfig:
-    """DaemonConfig from a TOML file; ConfigError naming the file or the key on any fault.
-    The file is read once: the text kept for recordings is the text parsed."""
-    p = Path(path)
+def load_config(name_or_path) -> DaemonConfig:
+    """DaemonConfig from a TOML file or a shipped example's name (``loopback``);
+    ConfigError naming the file once, and the key, on any fault. The file is read once:
+    the text kept for recordings is the text parsed."""
+    path = shipped_or_path(name_or_path, "", "daemon configuration")
+    text, data = read_toml(path)
+    return _parse_named(data, text, str(path))
+
+
+def _parse_named(data: dict, text: str, source: str) -> DaemonConfig:
     try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
-    return parse_config_text(text, source=str(p))
+        return parse_config(data, text=text, source=source)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def check_links(cfg: DaemonConfig) -> list[str]:
+    """What ``kns run`` would meet opening the inputs, checked without opening them: a
+    host that does not resolve, or two inputs listening on one UDP address, is a
+    ConfigError; a serial device missing now is a warning (returned: the daemon starts
+    and opens it when it appears)."""
+    where_from = f"{cfg.source}: " if cfg.source else ""
+    try:
+        return [where_from + w for w in _check_links(cfg)]
+    except ConfigError as exc:
+        raise ConfigError(where_from + str(exc)) from None
+
+
+def _check_links(cfg: DaemonConfig) -> list[str]:
+    warnings: list[str] = []
+    listening: list[tuple[int, int, str, int]] = []      # (input, family, address, port)
+    for k, i in enumerate(cfg.inputs):
+        key = f"config key 'input[{k}].url'"
+        scheme, where, number = split_url(i.url)
+        if scheme == "serial":
+            if not os.path.exists(where):
+                warnings.append(f"{key}: serial device {where} does not exist (yet); the daemon "
+                                f"will open it when it appears")
+            continue
+        try:
+            infos = socket.getaddrinfo(where, number, type=socket.SOCK_DGRAM if "udp" in scheme
+                                       else socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError) as exc:
+            why = exc.strerror if isinstance(exc, socket.gaierror) else str(exc)
+            raise ConfigError(f"{key}: host {where!r} does not resolve ({why}); expected a host "
+                              f"name or IP address") from None
+        if scheme != "udp" or number == 0:              # port 0: the kernel picks a free one
+            continue
+        for family, *_, address in infos:
+            for other, fam, addr, port in listening:
+                if (other != k and fam == family and port == number
+                        and (addr == address[0] or {addr, address[0]} & {"0.0.0.0", "::"})):
+                    raise ConfigError(f"{key}: {i.url} takes the address input[{other}] "
+                                      f"({cfg.inputs[other].url}) listens on; two inputs "
+                                      f"cannot listen on one address")
+            listening.append((k, family, address[0], number))
+    return warnings
 
 
 # --- reference documentation -------------------------------------------------------------

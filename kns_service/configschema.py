@@ -8,6 +8,7 @@ form.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 import types
@@ -110,25 +111,76 @@ def build(cls, data: dict, path: str = ""):
         raise ConfigError(f"config table '{path or '<root>'}': {exc}") from exc
 
 
-def load_toml(path) -> dict:
-    """Parsed TOML file; a syntax error becomes a ConfigError naming the file."""
+def read_toml(path) -> tuple[str, dict]:
+    """The text of a TOML file and its parsed table; a file that cannot be read, is not
+    UTF-8 text or not TOML is a ConfigError naming the file once."""
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: TOML syntax error: {exc}") from exc
+        text = p.read_bytes().decode("utf-8")
     except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                          f"{exc.start}); expected a TOML file") from None
+    return text, parse_toml(text, str(p))
 
 
-def shipped_or_path(name_or_path, directory, what: str) -> Path:
-    """The TOML file of a shipped name (``directory/NAME.toml``) or the given path; an
-    unknown name is a ConfigError listing the known ones."""
-    p = Path(name_or_path)
-    if p.suffix:
-        return p
-    p = Path(directory) / f"{name_or_path}.toml"
-    if not p.exists():
-        known = ", ".join(sorted(q.stem for q in Path(directory).glob("*.toml")))
-        raise ConfigError(f"unknown {what} {str(name_or_path)!r}; known: {known}")
+def parse_toml(text: str, source: str) -> dict:
+    """Parsed TOML text; a syntax error is a ConfigError naming ``source``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: TOML syntax error: {exc}") from None
+
+
+def load_toml(path) -> dict:
+    """Parsed TOML file (see :func:`read_toml` for its errors)."""
+    return read_toml(path)[1]
+
+
+def build_file(cls, path, data: dict | None = None):
+    """Instance of dataclass ``cls`` from a TOML file (its parsed table ``data`` when
+    already read); any error names the file once."""
+    data = load_toml(path) if data is None else data
+    try:
+        return build(cls, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def merge_tables(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` merged in: tables recursively, any other value of ``over``
+    replacing that of ``base``. Neither input is changed."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge_tables(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+SHIPPED_PACKAGE = "kns_config"     # the source tree's config/ folder (pyproject.toml)
+
+
+def shipped_dir(kind: str = "") -> Path:
+    """The folder of the shipped TOML files: the example daemon configurations (``kind``
+    ""), ``"scenarios"`` or ``"imu_profiles"``. They are package data, so this works from
+    any working directory, in an editable install as in a wheel."""
+    return Path(importlib.resources.files(SHIPPED_PACKAGE).joinpath(kind))
+
+
+def shipped_names(kind: str = "") -> list[str]:
+    """The names of the shipped TOML files of ``kind`` (see :func:`shipped_dir`)."""
+    return sorted(p.stem for p in shipped_dir(kind).glob("*.toml"))
+
+
+def shipped_or_path(name_or_path, kind: str, what: str) -> Path:
+    """The TOML file of a shipped name of ``kind`` (``paper-gnss``; see
+    :func:`shipped_dir`), or the given file path (anything with a suffix or a directory
+    part, returned as is); an unknown name is a ConfigError listing the known ones."""
+    text = str(name_or_path)
+    if Path(text).suffix or "/" in text:
+        return Path(text)
+    p = shipped_dir(kind) / f"{text}.toml"
+    if not p.is_file():
+        raise ConfigError(f"unknown {what} {text!r}; expected one of "
+                          f"{', '.join(shipped_names(kind))} or a TOML file")
     return p

@@ -34,32 +34,33 @@ import numpy as np
 from drivers.logs import LogData, ReferenceSeries
 from drivers.samples import GnssFix, ImuSample, RadarAltitude
 
-from .configschema import build, load_toml, shipped_or_path
+from .config import imu_profile_names as profile_names
+from .config import with_imu_profile
+from .configschema import ConfigError, build, load_toml, shipped_or_path
 from .fusion import IMU_GAP_PERIODS, FusionConfig, FusionCore, NavSolution
 from .nav import earth
 from .nav.attitude import dcm_to_euler, euler_to_dcm, wrap_pi
 from .nav.strapdown import NavState, RateIntegrator, Strapdown
 
-PROFILE_DIR = Path(__file__).resolve().parent.parent / "config" / "imu_profiles"
 DEFAULT_PROFILE = "consumer-mems"
 HEADING_CHOICES = ("autopilot", "config", "gnss", "gyrocompass")
 VEHICLE_CHOICES = ("auto", "multirotor", "other")
 
 
 # --- configuration -----------------------------------------------------------------------
-def profile_names() -> list[str]:
-    """Names of the shipped IMU profiles (config/imu_profiles/*.toml)."""
-    return sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
-
-
 def load_fusion_config(path_or_profile: str | Path) -> FusionConfig:
-    """A FusionConfig from a shipped profile name (``consumer-mems``) or a TOML file: a
-    FusionConfig table at the top level, or under ``[fusion]`` (a daemon config)."""
-    p = shipped_or_path(path_or_profile, PROFILE_DIR, "IMU profile")
+    """A FusionConfig from a shipped profile name (``consumer-mems``, see
+    :func:`profile_names`) or a TOML file: a FusionConfig table at the top level, or under
+    ``[fusion]`` (a daemon config); either may name an ``imu_profile`` beneath its own
+    keys. Errors name the file once."""
+    p = shipped_or_path(path_or_profile, "imu_profiles", "IMU profile")
     data = load_toml(p)
-    if isinstance(data.get("fusion"), dict):
-        return build(FusionConfig, data["fusion"], "fusion")
-    return build(FusionConfig, data)
+    key = "fusion" if isinstance(data.get("fusion"), dict) else ""
+    table = data["fusion"] if key else data
+    try:
+        return build(FusionConfig, with_imu_profile(table, f"{key}.imu_profile".lstrip(".")), key)
+    except ConfigError as exc:
+        raise ConfigError(f"{p}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -359,8 +360,12 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     :func:`config_for_log`) and compare with the log's references."""
     imu_src = _pick(log.imu_sources(), options.imu_source, "IMU")
     if imu_src is None:
-        raise ValueError(f"{log.path}: no IMU samples")
+        raise ValueError(f"{log.path}: the log has no IMU samples; expected a flight log with "
+                         "IMU records")
     gnss_src = _pick(log.gnss_sources(), options.gnss_source, "GNSS")
+    if gnss_src is None:
+        raise ValueError(f"{log.path}: the log has no GNSS samples; KNS needs GNSS fixes to "
+                         "align and to be compared with")
     t0 = log.span_s()[0]
     imu_t = np.array([log.time_s(s) for s in log.samples if s.source == imu_src])
     cfg, note = config_for_log(cfg, log, measured_rate_hz(imu_t), options)
@@ -390,6 +395,10 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
             elif dr[k] is not None:
                 dr[k].push(s, rel)
         trace.add(rel, sol, bool(active))
+    if not trace.t_s:
+        raise ValueError(f"{log.path}: no KNS solution: the filter never aligned in "
+                         f"{np.ptp(imu_t):.0f} s of IMU samples (it needs "
+                         f"{cfg.alignment.static_s:g} s at rest and a valid GNSS fix)")
     trace = trace.freeze()
     comparisons = compare(trace, log, t0, options, outages, dr)
     result = ReplayResult(log, cfg, note, imu_src, gnss_src, t0, trace, outages,

@@ -297,7 +297,8 @@ def read_file(path, stats: ReadStats | None = None):
     p = Path(path)
     buf = p.read_bytes()
     if not buf.startswith(MAGIC):
-        raise ValueError(f"{p}: not a KNS recording (bad magic)")
+        raise ValueError(f"{p}: not a KNS recording (bad magic: it does not start with the "
+                         f"recorder's KNSREC header)")
     links: list[str] = []
     i = len(MAGIC)
     while i < len(buf):
@@ -330,12 +331,14 @@ def session_header(path) -> dict:
         if rec.type is RecordType.SESSION:
             return json.loads(rec.payload)
         break
-    raise ValueError(f"{path}: no SESSION record at the start")
+    raise ValueError(f"{path}: no SESSION record at the start (the file is cut off before its "
+                     f"header ends, or corrupt there): nothing to replay with")
 
 
 def session_files(path) -> list[Path]:
-    """The files of the session ``path`` belongs to, from its part on, in order. A
-    directory stands for its most recent session (from its first part kept)."""
+    """The files of the session ``path`` belongs to, from its part on, in order (a file not
+    named as the recorder names its parts: that file alone). A directory stands for its
+    most recent session (from its first part kept)."""
     p = Path(path)
     if p.is_dir():
         files = sorted(p.glob(f"kns-*{SUFFIX}"))
@@ -346,6 +349,8 @@ def session_files(path) -> list[Path]:
         return sorted(f for f in files if f"-{session}-" in f.name)
     header = session_header(p)
     parts = sorted(p.parent.glob(f"kns-*-{header['session']}-*{SUFFIX}"))
+    if p not in parts:                  # renamed: it stands alone
+        return [p]
     return [f for f in parts if f.name >= p.name]
 
 

@@ -23,7 +23,8 @@ from drivers.logs.tlog import split_tlog
 
 from .app import NavPipeline
 from .config import DaemonConfig, InputConfig, parse_config_text
-from .recorder import MAGIC, ReadStats, RecordType, read_session, session_files, session_header, unpack_solution
+from .recorder import (MAGIC, SUFFIX, ReadStats, RecordType, read_session, session_files, session_header,
+                       unpack_solution)
 
 
 @dataclass
@@ -84,9 +85,10 @@ def _same(x, y) -> bool:
 
 
 def is_tlog(path) -> bool:
-    """Whether ``path`` is a MAVLink telemetry log (by suffix, or by not being a recording)."""
+    """Whether ``path`` is a MAVLink telemetry log (by suffix, or by not being a recording);
+    a ``.knsrec`` file never is."""
     p = Path(path)
-    if p.is_dir():
+    if p.is_dir() or p.suffix.lower() == SUFFIX:
         return False
     if p.suffix.lower() == ".tlog":
         return True

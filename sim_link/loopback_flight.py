@@ -22,11 +22,12 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from kns_service.configschema import merge_tables, shipped_dir
+
 from .emulator import Emulator, EmulatorConfig
 from .faults import FaultProxy
 
-ROOT = Path(__file__).resolve().parent.parent
-LOOPBACK = ROOT / "config" / "loopback.toml"
+LOOPBACK = shipped_dir() / "loopback.toml"
 LOOPBACK_PORTS = {"fc": 14550, "imu": 14560, "rvs": 14561, "gnss": 14562}
 
 
@@ -64,21 +65,13 @@ def to_toml(data: dict, prefix: str = "") -> str:
     return "\n".join(x for x in out if x)
 
 
-def merge(base: dict, over: dict) -> dict:
-    """``base`` with ``over`` merged in (tables recursively)."""
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def loopback_config(ports: dict[str, int], overrides: dict | None = None) -> dict:
     """config/loopback.toml (a dict) on ``ports`` (input name -> UDP port) with overrides."""
     data = tomllib.loads(LOOPBACK.read_text())
     for inp in data["input"]:
         host = inp["url"].rsplit(":", 1)[0]
         inp["url"] = f"{host}:{ports[inp['name']]}"
-    return merge(data, overrides or {})
+    return merge_tables(data, overrides or {})
 
 
 @dataclass
@@ -113,7 +106,7 @@ class DaemonProcess:
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen([sys.executable, "-m", "kns_service.cli", "run", "--config",
                                       str(self.config_path), "--stats", str(self.stats_path)],
-                                     cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+                                     stdout=self._log, stderr=subprocess.STDOUT, env=env)
         return self.proc
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> int | None:

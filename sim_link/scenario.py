@@ -1,17 +1,13 @@
 """Scenarios: a truth trajectory, the sensors' truth error models and the timeline of
-aiding (GNSS on, GNSS lost, outages), loaded from ``config/scenarios/NAME.toml``."""
+aiding (GNSS on, GNSS lost, outages), loaded from ``config/scenarios/NAME.toml`` (shipped as
+package data) or any TOML file."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
-
-from kns_service.configschema import build, load_toml, param, shipped_or_path
+from kns_service.configschema import build_file, param, shipped_names, shipped_or_path
 
 from .sensors import GnssErrorConfig, ImuErrorConfig, RvsErrorConfig
 from .trajectory import TrajectoryConfig
-
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
-
 
 @dataclass(frozen=True)
 class Outage:
@@ -61,6 +57,8 @@ class Scenario:
 
     name: str = param()
     description: str = param("")
+    daemon_config: str = param("loopback", doc="the daemon configuration kns demo flies it "
+                                               "with: a shipped name or a TOML file")
     trajectory: TrajectoryConfig = param(default_factory=TrajectoryConfig)
     timeline: Timeline = param(default_factory=Timeline)
     initial: InitialErrors = param(default_factory=InitialErrors)
@@ -71,10 +69,9 @@ class Scenario:
 
 def scenario_names() -> list[str]:
     """Names of the scenarios shipped in config/scenarios."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    return shipped_names("scenarios")
 
 
 def load_scenario(name_or_path: str) -> Scenario:
     """A scenario by shipped name (``paper-gnss``) or by TOML file path."""
-    p = shipped_or_path(name_or_path, SCENARIO_DIR, "scenario")
-    return build(Scenario, load_toml(p))
+    return build_file(Scenario, shipped_or_path(name_or_path, "scenarios", "scenario"))

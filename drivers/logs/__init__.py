@@ -172,6 +172,8 @@ def read_log(path, **options) -> LogData:
     ``.tlog`` MAVLink telemetry, ``.ulg`` PX4 ULog); ``options`` go to the reader."""
     p = Path(path)
     suffix = p.suffix.lower()
+    if suffix in LOG_SUFFIXES and p.is_file() and p.stat().st_size == 0:
+        raise ValueError(f"{p}: empty file; expected a flight log ({suffix})")
     if suffix == ".bin":
         from .dataflash import read_dataflash
         return read_dataflash(p, **options)

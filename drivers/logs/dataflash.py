@@ -26,6 +26,8 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+import os
+import sys
 from pathlib import Path
 
 from pymavlink import DFReader
@@ -206,6 +208,23 @@ def _vehicle(firmware: str | None) -> str | None:
     return "fixed_wing" if firmware.startswith("ArduPlane") else "other"
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Standard error silenced, Python's and the file descriptor's alike (pymavlink's
+    compiled indexer writes "bad header" lines to fd 2 for every byte it skips)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        with contextlib.redirect_stderr(io.StringIO()):
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float = 3.0,
                    limits: Limits = Limits(), counters: Counters | None = None) -> LogData:
     """Decode an ArduPilot DataFlash ``.bin`` log.
@@ -218,7 +237,7 @@ def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float = 3.0
     p = Path(path)
     counters = counters if counters is not None else Counters()
     dec = _DataflashDecoder(geoid_undulation_m, uere_m, limits, counters)
-    with contextlib.redirect_stderr(io.StringIO()):       # DFReader prints what it skips
+    with _quiet_stderr():                                # DFReader prints what it skips
         reader = DFReader.DFReader_binary(str(p), zero_time_base=False)
         end = 0
         while True:

@@ -1,8 +1,10 @@
-"""``kns check-config FILE``: validate a daemon configuration.
+"""``kns check-config FILE``: validate a daemon configuration, and what ``kns run`` would
+meet opening its inputs (host names that do not resolve, two inputs on one UDP address).
 
-Exit status 0 when valid (a summary is printed), 2 when the file cannot be read, is not
-TOML, or any key is unknown, of the wrong type or out of range (the message names the key
-path and the expected form)."""
+Exit status 0 when valid (a summary is printed; a serial device missing now is a warning
+on stderr: the daemon opens it when it appears), 2 when the file cannot be read, is not
+UTF-8 text or not TOML, or any key is unknown, of the wrong type or out of range: one line
+naming the file, the key path and the expected form."""
 from __future__ import annotations
 
 import sys
@@ -30,14 +32,11 @@ def summary(cfg) -> str:
 
 
 def check(args) -> int:
-    from ..config import load_config
-    from ..configschema import ConfigError
+    from ..config import check_links, load_config
 
-    try:
-        cfg = load_config(args.file)
-    except ConfigError as exc:
-        print(f"{args.file}: invalid: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_config(args.file)
+    for warning in check_links(cfg):
+        print(f"kns check-config: warning: {warning}", file=sys.stderr)
     if not args.quiet:
         print(summary(cfg))
     return 0

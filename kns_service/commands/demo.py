@@ -1,6 +1,7 @@
 """``kns demo``: the main job on an embedded default. Starts the daemon (``kns run --config
-config/loopback.toml``, a subprocess) and the device emulator (in this process) on
-loopback UDP, flies ``paper-rvs`` ten times faster than real time (about two minutes), shows
+CONFIG``, a subprocess: by default the shipped configuration the scenario names, its
+``daemon_config``: ``config/loopback.toml`` for ``paper-rvs``) and the device emulator (in
+this process) on loopback UDP, flies ``paper-rvs`` ten times faster than real time (about two minutes), shows
 a live status line, and ends with the accuracy summary against truth and the path of the
 plot. Exit status 0 when the flight completed with the daemon's outputs scored; non-zero
 (with the reason) when the daemon is not there, does not start, or fails."""
@@ -15,8 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CONFIG = ROOT / "config" / "loopback.toml"
+from ..configschema import ConfigError, shipped_or_path
+
 EXIT_NO_DAEMON = 3
 EXIT_FAILED = 1
 
@@ -49,7 +50,7 @@ def fc_target(cfg, config: Path) -> str:
     url = cfg.input(name).url if name else "udp:127.0.0.1:14550"
     scheme, _, rest = url.partition(":")
     if scheme != "udp":
-        raise ValueError(f"{config}: the flight-controller link must listen on UDP (udp:HOST:PORT), got {url!r}")
+        raise ConfigError(f"{config}: the flight-controller link must listen on UDP (udp:HOST:PORT), got {url!r}")
     return "udpout:" + rest
 
 
@@ -69,7 +70,7 @@ class Daemon:
         self._log = open(self.log_path, "wb")
         env = dict(os.environ)
         env.pop("NOTIFY_SOCKET", None)
-        self.proc = subprocess.Popen(self.cmd, cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
 
     def exited(self) -> int | None:
@@ -162,19 +163,18 @@ def _gnss_plan(tl) -> str:
 
 def run_demo(args) -> int:
     from sim_link.emulator import EmulatorConfig, PeerTimeout
-    from sim_link.scenario import load_scenario
 
     from ..config import load_config
     from .emulate import StatusPrinter, fc_behaviour, summary_lines
 
-    config = Path(args.config)
+    scn = args.scenario
+    config = shipped_or_path(args.config or scn.daemon_config, "", "daemon configuration").resolve()
     why = daemon_missing(config)
     if why:
         print(f"kns demo: cannot run: {why}. The demo flies the emulator against the real daemon "
               "and will not fake it.", file=sys.stderr)
         return EXIT_NO_DAEMON
     out = Path(args.out)
-    scn = load_scenario(args.scenario)
     daemon_cfg = load_config(config)
     emu_cfg = EmulatorConfig(scenario=scn, seed=args.seed, speedup=args.speedup,
                              target_url=fc_target(daemon_cfg, config),
@@ -182,8 +182,7 @@ def run_demo(args) -> int:
                              **fc_behaviour(args))
     hold = scn.initial.alignment_s if scn.trajectory.speed_mps == 0.0 else 0.0
     flight_s = scn.trajectory.duration_s + hold
-    print(f"KNS demo: the daemon (kns run --config {config.relative_to(ROOT) if config.is_relative_to(ROOT) else config})"
-          f" and the device emulator on loopback UDP.\n"
+    print(f"KNS demo: the daemon (kns run --config {config}) and the device emulator on loopback UDP.\n"
           f"Flying {scn.name}: {hold:.0f} s on the ground, then {scn.trajectory.duration_s:.0f} s of flight "
           f"({_gnss_plan(scn.timeline)}) at x{args.speedup:g}: about "
           f"{flight_s / args.speedup / 60:.1f} min.", flush=True)
@@ -225,15 +224,15 @@ def run_demo(args) -> int:
 
 
 def register(sub) -> None:
-    from .emulate import add_fc_behaviour_options
+    from . import argtypes
+    from .emulate import add_common_options
 
     p = sub.add_parser("demo", help="the daemon and the emulator on loopback: paper-rvs at x10, scored live")
-    p.add_argument("--scenario", default="paper-rvs", help="scenario name or TOML path (default paper-rvs)")
-    p.add_argument("--speedup", type=float, default=10.0, help="device clocks K times faster (default 10)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="the daemon's configuration")
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="report, plot and daemon log")
-    add_fc_behaviour_options(p)
-    p.add_argument("--wait-peer", type=float, default=90.0,
-                   help="wall seconds to wait for the daemon's first HEARTBEAT")
+    p.add_argument("--scenario", default="paper-rvs", type=argtypes.scenario,
+                   help="scenario name or TOML file (default paper-rvs)")
+    p.add_argument("--config", type=argtypes.daemon_config, default=None,
+                   help="the daemon's configuration, a shipped name or a file (default: the "
+                        "scenario's daemon_config, loopback for paper-rvs)")
+    p.add_argument("--out", type=argtypes.out_dir, default=Path("out/demo"), help="report, plot and daemon log")
+    add_common_options(p, speedup=10.0, wait_peer_s=90.0)
     p.set_defaults(func=run_demo)

@@ -160,12 +160,11 @@ def origin_lines(report: dict) -> list[str]:
 
 def _config_from_args(args):
     from sim_link.emulator import EmulatorConfig
-    from sim_link.scenario import load_scenario
 
-    host, _, port = args.bind.rpartition(":")
+    host, port = args.bind
     return EmulatorConfig(
-        scenario=load_scenario(args.scenario), seed=args.seed, protocol=args.protocol, speedup=args.speedup,
-        target_url=args.target, bind_host=host or "127.0.0.1", bind_port=int(port), imu_url=args.imu_url,
+        scenario=args.scenario, seed=args.seed, protocol=args.protocol, speedup=args.speedup,
+        target_url=args.target, bind_host=host, bind_port=port, imu_url=args.imu_url,
         rvs_url=args.rvs_url, gnss_url=args.gnss_url, duration_s=args.duration, ground_hold_s=args.ground_hold,
         wait_peer_s=args.wait_peer, linger_s=args.linger, **fc_behaviour(args))
 
@@ -176,13 +175,27 @@ def fc_behaviour(args) -> dict:
             "reboot_gap_s": args.reboot_gap}
 
 
-def add_fc_behaviour_options(p) -> None:
-    """--refuse, --reboot-at, --reboot-gap (shared by ``kns emulate`` and ``kns demo``)."""
+def add_common_options(p, *, speedup: float, wait_peer_s: float) -> None:
+    """The options ``kns emulate`` and ``kns demo`` share: the scenario's clocks and seed,
+    the wait for the daemon, the flight controller's behaviour (refusals, a reboot)."""
+    from . import argtypes
+
+    lo, hi = argtypes.SPEEDUP_RANGE
+    p.add_argument("--speedup", type=argtypes.speedup, default=speedup,
+                   help=f"device clocks K times faster, {lo:g} to {hi:g} (default {speedup:g})")
+    p.add_argument("--seed", type=argtypes.seed, default=1,
+                   help=f"0 to {argtypes.SEED_MAX} (default 1)")
+    p.add_argument("--wait-peer", type=argtypes.number(0.0, 3600.0, unit="s"), default=wait_peer_s,
+                   help=f"wall seconds to wait for the daemon's HEARTBEAT before flying "
+                        f"(default {wait_peer_s:g})")
     p.add_argument("--refuse", action="append", default=[], metavar="MESSAGE",
+                   type=argtypes.mavlink_message,
                    help="deny SET_MESSAGE_INTERVAL for MESSAGE (e.g. DISTANCE_SENSOR); repeatable")
-    p.add_argument("--reboot-at", type=float, default=None, metavar="S",
+    p.add_argument("--reboot-at", type=argtypes.number(0.0, 1e6, unit="s"), default=None,
+                   metavar="S",
                    help="simulate a flight-controller reboot S simulated seconds into the flight")
-    p.add_argument("--reboot-gap", type=float, default=5.0, metavar="S",
+    p.add_argument("--reboot-gap", type=argtypes.number(0.0, 3600.0, lo_open=True, unit="s"),
+                   default=5.0, metavar="S",
                    help="flight-controller seconds of silence of the reboot (default 5)")
 
 
@@ -233,24 +246,29 @@ def run_emulate(args) -> int:
 
 
 def register(sub) -> None:
+    from . import argtypes
+
     p = sub.add_parser("emulate", help="UDP device emulator acting as the flight controller; scores the outputs")
-    p.add_argument("--scenario", required=True, help="scenario name (config/scenarios) or TOML path")
-    p.add_argument("--target", default=DEFAULT_TARGET,
+    p.add_argument("--scenario", required=True, type=argtypes.scenario,
+                   help="scenario name (config/scenarios) or TOML file")
+    p.add_argument("--target", default=DEFAULT_TARGET, type=argtypes.link_url,
                    help=f"the daemon's flight-controller link (default {DEFAULT_TARGET})")
-    p.add_argument("--speedup", type=float, default=1.0, help="device clocks run K times faster (default 1)")
     p.add_argument("--protocol", choices=("mavlink", "serial-frames"), default="mavlink")
-    p.add_argument("--out", type=Path, default=Path("out/emulate"), help="report directory")
-    p.add_argument("--duration", type=float, default=None, help="simulated seconds to play (default: all)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--bind", default="127.0.0.1:14551", help="the flight controller's own UDP address")
-    p.add_argument("--imu-url", default="udpout:127.0.0.1:14560", help="serial-frames: KNS IMU frames")
-    p.add_argument("--rvs-url", default="udpout:127.0.0.1:14561", help="serial-frames: KNS RVS frames")
-    p.add_argument("--gnss-url", default="udpout:127.0.0.1:14562", help="serial-frames: UBX NAV-PVT")
-    p.add_argument("--ground-hold", type=float, default=None,
+    p.add_argument("--out", type=argtypes.out_dir, default=Path("out/emulate"), help="report directory")
+    p.add_argument("--duration", type=argtypes.number(0.0, 1e6, lo_open=True, unit="s"), default=None,
+                   help="simulated seconds to play (default: all)")
+    p.add_argument("--bind", type=argtypes.host_port, default=("127.0.0.1", 14551),
+                   help="the flight controller's own UDP address HOST:PORT (default 127.0.0.1:14551)")
+    p.add_argument("--imu-url", default="udpout:127.0.0.1:14560", type=argtypes.link_url,
+                   help="serial-frames: KNS IMU frames")
+    p.add_argument("--rvs-url", default="udpout:127.0.0.1:14561", type=argtypes.link_url,
+                   help="serial-frames: KNS RVS frames")
+    p.add_argument("--gnss-url", default="udpout:127.0.0.1:14562", type=argtypes.link_url,
+                   help="serial-frames: UBX NAV-PVT")
+    p.add_argument("--ground-hold", type=argtypes.number(0.0, 3600.0, unit="s"), default=None,
                    help="stationary seconds before motion (default: the scenario's alignment window)")
-    p.add_argument("--wait-peer", type=float, default=30.0,
-                   help="wall seconds to wait for the daemon's HEARTBEAT before flying (0: fly at once)")
-    p.add_argument("--linger", type=float, default=1.0, help="wall seconds to listen after the last sample")
+    p.add_argument("--linger", type=argtypes.number(0.0, 600.0, unit="s"), default=1.0,
+                   help="wall seconds to listen after the last sample")
     p.add_argument("--quiet", action="store_true", help="no live status line")
-    add_fc_behaviour_options(p)
+    add_common_options(p, speedup=1.0, wait_peer_s=30.0)
     p.set_defaults(func=run_emulate)

@@ -1,7 +1,8 @@
 """``kns montecarlo``: the simulation bench."""
 from __future__ import annotations
 
-from pathlib import Path
+MAX_RUNS = 10000            # 11 times the paper's 880: about 20 min on 2 cores
+MAX_WORKERS = 64
 
 
 def filter_configs(name: str, scn, belief: str = "datasheet"):
@@ -25,9 +26,8 @@ def filter_configs(name: str, scn, belief: str = "datasheet"):
 def run_bench(args) -> int:
     from sim_link.montecarlo import run_montecarlo
     from sim_link.report import gnss_table, rvs_table, table_markdown, write_report
-    from sim_link.scenario import load_scenario
 
-    scn = load_scenario(args.scenario)
+    scn = args.scenario
     if scn.trajectory.multirotor is not None:
         from ..configschema import ConfigError
         raise ConfigError(f"scenario {scn.name!r} is a multirotor flight: the Monte Carlo bench "
@@ -47,16 +47,23 @@ def run_bench(args) -> int:
 
 
 def register(sub) -> None:
+    from . import argtypes
+
     p = sub.add_parser("montecarlo", help="Monte Carlo simulation bench")
-    p.add_argument("--scenario", required=True, help="scenario name or TOML path")
-    p.add_argument("--runs", type=int, default=880)
+    p.add_argument("--scenario", required=True, type=argtypes.scenario,
+                   help="scenario name (config/scenarios) or TOML file")
+    p.add_argument("--runs", type=argtypes.integer(1, MAX_RUNS), default=880,
+                   help=f"realizations, 1 to {MAX_RUNS} (default 880)")
     p.add_argument("--config", choices=("paper", "full", "both"), default="both")
     p.add_argument("--belief", choices=("datasheet", "default"), default="datasheet",
                    help="full filter's sensor belief: from the scenario's IMU datasheet "
                         "(with gyro misalignment states without RVS), or the FilterConfig "
                         "defaults")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--workers", type=argtypes.integer(1, MAX_WORKERS), default=2,
+                   help=f"worker processes, 1 to {MAX_WORKERS} (default 2)")
+    p.add_argument("--seed", type=argtypes.seed, default=1,
+                   help=f"0 to {argtypes.SEED_MAX} (default 1)")
+    p.add_argument("--out", type=argtypes.out_dir, required=True,
+                   help="report directory (created; checked before the runs)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_bench)

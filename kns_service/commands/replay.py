@@ -53,13 +53,23 @@ def kind_of(path: Path) -> str:
 
 def replay_flight_log(args) -> dict:
     """Replay a flight log (see :mod:`kns_service.logreplay`); returns the summary."""
+    import logging
+
     from drivers.logs import read_log
 
     from ..logreplay import (DEFAULT_PROFILE, ReplayOptions, load_fusion_config, replay_log,
                              write_outputs)
     config_file = args.config or args.profile or DEFAULT_PROFILE
     cfg = load_fusion_config(config_file)
-    log = read_log(args.log, geoid_undulation_m=args.geoid_undulation)
+    # the records the reader skips are counted and summed up after the replay, not logged
+    # one warning each (a foreign or cut-off file then fails in one line)
+    counters_log = logging.getLogger("drivers.counters")
+    level = counters_log.level
+    counters_log.setLevel(logging.ERROR)
+    try:
+        log = read_log(args.log, geoid_undulation_m=args.geoid_undulation)
+    finally:
+        counters_log.setLevel(level)
     options = ReplayOptions(imu_source=args.imu, gnss_source=args.gnss,
                             outages=tuple(args.gnss_outage or ()), heading=args.heading,
                             gnss_delay_s=args.gnss_delay, window_s=args.window,
@@ -83,6 +93,10 @@ def format_summary(s: dict) -> str:
     lines = [f"{s['log']}: {s['format']}, {s['duration_s']:.0f} s, IMU {s['imu_source']} "
              f"{s['imu_rate_hz']:.0f} Hz, GNSS {s['gnss_source']} {s['gnss_rate_hz']:.1f} Hz, "
              f"reached end: {s['reached_end']}"]
+    rejected = [f"{source} {reason} {n}" for source, counts in s.get("log_counters", {}).items()
+                for reason, n in counts.items() if reason != "accepted"]
+    if rejected:
+        lines.append(f"  skipped while reading: {', '.join(rejected)}")
     if "vs_gps" in s:
         g = s["vs_gps"]
         lines.append(f"  KNS - GPS horizontal: {_fmt(g['horizontal_m'], 'm')}; "
@@ -110,6 +124,8 @@ def replay_kns_recording(args) -> dict:
 
     config = load_config(args.config) if args.config else None
     res = replay_session(args.log, config)
+    if not res.chunks:
+        raise ValueError(f"{args.log}: no INPUT records after the session header; nothing to replay")
     args.out.mkdir(parents=True, exist_ok=True)
     lines = ["t_s,mode,valid,lat_deg,lon_deg,h_m,v_n_mps,v_e_mps,v_d_mps,roll_deg,"
              "pitch_deg,yaw_deg,quality,reset_counter"]
@@ -127,38 +143,30 @@ def replay_kns_recording(args) -> dict:
                "files": ["solutions.csv", "summary.json"]}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     print(f"{args.log}: {len(res.solutions)} solutions replayed, "
-          f"identical to the recording: {res.identical}")
+          f"identical to the recording: {res.identical}"
+          + (" (cut off: replayed up to its last whole record)" if res.truncated else ""))
     return summary
 
 
 def run_replay(args) -> int:
     try:
         kind = kind_of(args.log)
-    except ValueError as exc:
-        print(f"kns replay: {exc}", file=sys.stderr)
-        return 2
-    if not args.log.exists():
-        print(f"kns replay: {args.log}: no such file or directory", file=sys.stderr)
-        return 2
-    if kind == "recording":
-        if args.gnss_outage or args.profile:
-            print("kns replay: --gnss-outage and --profile apply to flight logs only",
-                  file=sys.stderr)
-            return 2
-        replay_kns_recording(args)
-        return 0
-    if args.config and args.profile:
-        print("kns replay: give --config or --profile, not both", file=sys.stderr)
-        return 2
-    try:
-        replay_flight_log(args)
-    except ValueError as exc:                    # an unreadable log, a source it lacks
+        if not args.log.exists():
+            raise ValueError(f"{args.log}: no such file or directory")
+        if kind == "recording":
+            if args.gnss_outage or args.profile:
+                raise ValueError("--gnss-outage and --profile apply to flight logs only")
+            replay_kns_recording(args)
+        else:
+            replay_flight_log(args)
+    except (ValueError, OSError) as exc:     # not a log, an unreadable one, a source it lacks
         print(f"kns replay: {exc}", file=sys.stderr)
         return 2
     return 0
 
 
 def register(sub) -> None:
+    from . import argtypes
     from ..logreplay import HEADING_CHOICES, VEHICLE_CHOICES, profile_names
 
     p = sub.add_parser(
@@ -167,10 +175,13 @@ def register(sub) -> None:
                     "log's GPS and the autopilot's solution, or replay a KNS recording "
                     "through the daemon's pipeline.")
     p.add_argument("log", type=Path, help="LOG: .bin, .tlog, .ulg, .knsrec or a directory")
-    p.add_argument("--config", type=Path, help="FusionConfig TOML (or a daemon config: its "
-                   "[fusion] table); for a recording, the daemon config to replay with")
-    p.add_argument("--profile", help="IMU profile: " + ", ".join(profile_names())
-                   + " (default consumer-mems)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--config", type=argtypes.daemon_config,
+                       help="FusionConfig TOML (or a daemon config, shipped name or file: its "
+                            "[fusion] table); for a recording, the daemon config to replay with")
+    which.add_argument("--profile", type=argtypes.imu_profile,
+                       help="IMU profile, a name (" + ", ".join(profile_names())
+                            + "; default consumer-mems) or a TOML file")
     p.add_argument("--gnss-outage", action="append", type=_outage, metavar="START:DURATION",
                    help="withhold GNSS from KNS from START for DURATION s (from the log "
                         "start); repeatable")
@@ -184,12 +195,14 @@ def register(sub) -> None:
                    help="multirotor: fuse the rotor-drag model (the accelerometer as an "
                         "air-velocity sensor); other: do not; auto (default): as the log's "
                         "firmware or MAV_TYPE says")
-    p.add_argument("--gnss-delay", type=float, default=0.0, metavar="S",
-                   help="GNSS fixes are valid S seconds before their log time (default 0)")
-    p.add_argument("--geoid-undulation", type=float, default=0.0, metavar="M",
+    p.add_argument("--gnss-delay", type=argtypes.number(0.0, 5.0, unit="s"), default=0.0,
+                   metavar="S", help="GNSS fixes are valid S seconds before their log time "
+                                     "(default 0)")
+    p.add_argument("--geoid-undulation", type=argtypes.number(-150.0, 150.0, unit="m"),
+                   default=0.0, metavar="M",
                    help="added to the log's MSL heights (default 0: relative comparison)")
     p.add_argument("--window", type=_window, metavar="START:END",
                    help="replay only START..END s from the log start")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--out", type=argtypes.out_dir, required=True, help="output directory")
     p.set_defaults(func=run_replay)

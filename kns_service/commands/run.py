@@ -1,6 +1,7 @@
 """``kns run --config FILE``: the daemon (what systemd starts). SIGTERM and SIGINT shut it
 down cleanly: transports closed, recorder flushed, ``STOPPING=1`` to systemd, exit 0.
-Exit 2 for a configuration error (the key is named), 1 when an input cannot be opened."""
+Exit 2 for a configuration error, or a link ``kns check-config`` refuses (one line naming
+the file and the key), 1 when an input cannot be opened."""
 from __future__ import annotations
 
 import asyncio
@@ -24,11 +25,13 @@ def configure_logging(cfg) -> None:
 
 def run(args) -> int:
     from ..app import App, StartupError
-    from ..config import load_config
+    from ..config import check_links, load_config
 
     cfg = load_config(args.config)
     configure_logging(cfg.logging)
     log = logging.getLogger("kns")
+    for warning in check_links(cfg):
+        log.warning("%s", warning)
     log.info("kns run: configuration %s (%d inputs)", args.config, len(cfg.inputs))
     app = App(cfg, stats_path=args.stats)
 
@@ -47,8 +50,11 @@ def run(args) -> int:
 
 
 def register(sub) -> None:
+    from . import argtypes
+
     p = sub.add_parser("run", help="the navigation daemon (what systemd starts)")
-    p.add_argument("--config", required=True, type=Path, help="TOML configuration file")
-    p.add_argument("--stats", type=Path, default=None,
+    p.add_argument("--config", required=True, type=Path,
+                   help="TOML configuration file (or a shipped example's name: loopback)")
+    p.add_argument("--stats", type=argtypes.out_file, default=None,
                    help="write every counter as JSON to this file at exit")
     p.set_defaults(func=run)

@@ -25,10 +25,11 @@ import psutil
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim_link.loopback_flight import ROOT, DaemonProcess, LOOPBACK, free_udp_port, loopback_config, to_toml
+from sim_link.loopback_flight import DaemonProcess, LOOPBACK, free_udp_port, loopback_config, to_toml
 
 pytestmark = pytest.mark.skipif(not LOOPBACK.exists(), reason="config/loopback.toml missing")
 
+ROOT = Path(__file__).resolve().parents[2]
 KEY = bytes(range(1, 33))
 UNIT = ROOT / "systemd" / "kns.service"
 

@@ -76,8 +76,7 @@ def test_bad_arguments_are_clear_errors(tmp_path, capsys):
     assert "not a flight log" in capsys.readouterr().err
     assert main(["replay", str(tmp_path / "missing.bin"), "--out", str(tmp_path)]) == 2
     assert "no such file" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["replay", str(LOG_344), "--gnss-outage", "60-30", "--out", str(tmp_path)])
+    assert main(["replay", str(LOG_344), "--gnss-outage", "60-30", "--out", str(tmp_path)]) == 2
     assert "START:DURATION" in capsys.readouterr().err
     assert main(["replay", str(LOG_344), "--profile", "tactical", "--config",
                  str(tmp_path / "x.toml"), "--out", str(tmp_path)]) == 2
