@@ -19,8 +19,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/kns demo
 
+# loadgroup: the tests marked xdist_group("loopback-demo-ports") share one worker (kns demo
+# listens on the fixed ports of config/loopback*.toml; tests/packaging builds its venv once)
 test: $(STAMP)
-	$(PY) -m pytest -n 2 -q
+	$(PY) -m pytest -n 2 --dist loadgroup -q
 
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

@@ -1,9 +1,9 @@
 """`kns demo` with the multirotor scenario: the real daemon and the emulator on loopback.
 
 GIVEN config/scenarios/multirotor.toml (a MEMS quadcopter with rotor drag in wind, GNSS
-out for the last 30 s) and config/loopback-multirotor.toml (the drag model on),
-WHEN `kns demo --scenario multirotor --config config/loopback-multirotor.toml` flies it
-at x10 (about 20 s),
+out for the last 30 s), whose daemon_config is config/loopback-multirotor.toml (the drag
+model on),
+WHEN `kns demo --scenario multirotor` flies it at x10 (about 20 s),
 THEN it exits 0 with the flight completed and scored. The daemon fused the drag model and
 its log names it as the aid of the inertial mode. GLOBAL_POSITION_INT stays within a few
 metres of truth with GNSS. At the end of the outage it is within 20 m: 9 m measured;
@@ -16,15 +16,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.xdist_group("loopback-demo-ports")        # the fixed ports of the loopback configs
 def test_demo_flies_the_multirotor_with_rotor_drag(tmp_path):
     run = subprocess.run(
         [sys.executable, "-m", "kns_service.cli", "demo", "--scenario", "multirotor",
-         "--config", str(ROOT / "config" / "loopback-multirotor.toml"), "--out", str(tmp_path)],
+         "--out", str(tmp_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert "loopback-multirotor.toml" in run.stdout             # the scenario's daemon_config
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["completed"]
     stats = json.loads((tmp_path / "daemon_stats.json").read_text())
