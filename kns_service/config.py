@@ -573,6 +573,10 @@ def config_keys(cls=_ConfigFile, prefix: str = ""):
         if dataclasses.is_dataclass(inner):
             sub = f"{key}[]." if inner is not tp else f"{key}."
             yield from config_keys(inner, sub)
+            if inner is FusionConfig:            # read by with_imu_profile, not a field
+                yield (f"{sub}imu_profile", "string or none", None,
+                       " / ".join(imu_profile_names()) + " or a TOML file", "",
+                       "IMU profile: its [fusion] keys, under the ones this table writes")
             continue
         meta = f.metadata
         if f.default is not dataclasses.MISSING:

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.xdist_group("loopback-demo-ports")        # the fixed ports of the loopback configs
-def test_demo_flies_the_multirotor_with_rotor_drag(tmp_path):
+def test_demo_flies_the_multirotor_with_rotor_drag(tmp_path, demo_ports_free):
     run = subprocess.run(
         [sys.executable, "-m", "kns_service.cli", "demo", "--scenario", "multirotor",
          "--out", str(tmp_path)],

@@ -636,11 +636,14 @@ def test_kns_emulate_command(tmp_path, capsys):
     assert "report:" in out and (tmp_path / "report.json").exists() and (tmp_path / "errors.png").exists()
 
 
-def test_kns_demo_refuses_without_the_daemon(tmp_path, capsys):
+def test_kns_demo_refuses_a_missing_configuration(tmp_path, capsys):
+    """A configuration file that is not there is bad input: refused while parsing, in one
+    line naming it, exit 2 (exit 3 is for a daemon that is not there)."""
     from kns_service.cli import main
     rc = main(["demo", "--config", str(tmp_path / "missing.toml"), "--out", str(tmp_path)])
-    assert rc == 3
-    assert "does not exist" in capsys.readouterr().err
+    assert rc == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert "--config" in line and "missing.toml: no such file" in line
 
 
 def test_status_line_rewrites_itself_on_a_terminal():

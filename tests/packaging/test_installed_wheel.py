@@ -99,7 +99,7 @@ def test_replay_finds_the_default_imu_profile(kns):
     assert summary["reached_end"] and summary["config"]["file"] == "consumer-mems", res.stdout
 
 
-def test_demo_multirotor_finds_its_configuration(kns):
+def test_demo_multirotor_finds_its_configuration(kns, demo_ports_free):
     res = _ok(kns("demo", "--scenario", "multirotor", "--out", "demo", timeout=300))
     assert "loopback-multirotor.toml" in res.stdout
     report = json.loads((kns.cwd / "demo" / "report.json").read_text())
