@@ -368,14 +368,17 @@ def split_url(url: str) -> tuple[str, str, int]:
     return scheme, (where if scheme == "serial" else where.strip("[]")), int(number)
 
 
-def _check_url(url: str, key: str) -> None:
+def url_problem(url: str) -> str | None:
+    """What is wrong with a link URL (``udp:HOST:PORT``, ``udpout:HOST:PORT``,
+    ``tcp:HOST:PORT``, ``serial:PATH:BAUD``), or None."""
     scheme, _, rest = url.partition(":")
     where, _, number = rest.rpartition(":")
     if scheme not in URL_SCHEMES or not where or not number.isdigit():
-        raise ConfigError(f"config key '{key}': expected SCHEME:HOST_OR_PATH:NUMBER with scheme "
-                          f"one of {', '.join(URL_SCHEMES)}, got {url!r}")
+        return (f"expected SCHEME:HOST_OR_PATH:NUMBER with scheme one of {', '.join(URL_SCHEMES)}, "
+                f"got {url!r}")
     if scheme != "serial" and not 0 <= int(number) <= 65535:
-        raise ConfigError(f"config key '{key}': port in [0, 65535], got {number}")
+        return f"port in [0, 65535], got {number}"
+    return None
 
 
 def _cross_check(f: _ConfigFile) -> None:
@@ -394,7 +397,9 @@ def _cross_check(f: _ConfigFile) -> None:
         if i.name in names:
             raise ConfigError(f"config key '{base}.name': duplicate input name {i.name!r}")
         names.add(i.name)
-        _check_url(i.url, f"{base}.url")
+        problem = url_problem(i.url)
+        if problem:
+            raise ConfigError(f"config key '{base}.url': {problem}")
         scheme, where, _ = split_url(i.url)
         if scheme == "serial":
             device = os.path.normpath(where)
@@ -507,18 +512,10 @@ def check_links(cfg: DaemonConfig) -> list[str]:
     host that does not resolve, or two inputs listening on one UDP address, is a
     ConfigError; a serial device missing now is a warning (returned: the daemon starts
     and opens it when it appears)."""
-    where_from = f"{cfg.source}: " if cfg.source else ""
-    try:
-        return [where_from + w for w in _check_links(cfg)]
-    except ConfigError as exc:
-        raise ConfigError(where_from + str(exc)) from None
-
-
-def _check_links(cfg: DaemonConfig) -> list[str]:
     warnings: list[str] = []
     listening: list[tuple[int, int, str, int]] = []      # (input, family, address, port)
     for k, i in enumerate(cfg.inputs):
-        key = f"config key 'input[{k}].url'"
+        key = f"{cfg.source + ': ' if cfg.source else ''}config key 'input[{k}].url'"
         scheme, where, number = split_url(i.url)
         if scheme == "serial":
             if not os.path.exists(where):

@@ -34,7 +34,7 @@ import numpy as np
 from drivers.logs import LogData, ReferenceSeries
 from drivers.samples import GnssFix, ImuSample, RadarAltitude
 
-from .config import imu_profile_names as profile_names
+from .config import imu_profile_names as profile_names  # noqa: F401 - kns replay --help
 from .config import with_imu_profile
 from .configschema import ConfigError, build, load_toml, shipped_or_path
 from .fusion import IMU_GAP_PERIODS, FusionConfig, FusionCore, NavSolution
@@ -55,10 +55,10 @@ def load_fusion_config(path_or_profile: str | Path) -> FusionConfig:
     keys. Errors name the file once."""
     p = shipped_or_path(path_or_profile, "imu_profiles", "IMU profile")
     data = load_toml(p)
-    key = "fusion" if isinstance(data.get("fusion"), dict) else ""
-    table = data["fusion"] if key else data
     try:
-        return build(FusionConfig, with_imu_profile(table, f"{key}.imu_profile".lstrip(".")), key)
+        if isinstance(data.get("fusion"), dict):
+            return build(FusionConfig, with_imu_profile(data["fusion"]), "fusion")
+        return build(FusionConfig, with_imu_profile(data, "imu_profile"))
     except ConfigError as exc:
         raise ConfigError(f"{p}: {exc}") from None
 

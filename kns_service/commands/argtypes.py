@@ -87,9 +87,11 @@ def _shipped(kind: str, what: str):
     """A shipped name of ``kind`` or an existing file (returned as given)."""
     def parse(text: str) -> str:
         try:
-            existing_file(shipped_or_path(text, kind, what))
+            p = shipped_or_path(text, kind, what)
         except ConfigError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
+        if not p.is_file():
+            raise argparse.ArgumentTypeError(f"{p}: {'is not a file' if p.exists() else 'no such file'}")
         return text
     return parse
 
@@ -108,26 +110,12 @@ def scenario(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def existing_file(text) -> Path:
-    """A file that exists."""
-    p = Path(text)
-    if not p.is_file():
-        raise argparse.ArgumentTypeError(f"{p}: {'is not a file' if p.exists() else 'no such file'}")
-    return p
-
-
-URL_SCHEMES = ("udp", "udpout", "tcp", "serial")
-
-
 def link_url(text: str) -> str:
-    """A transport URL: ``udp:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or
-    ``serial:PATH:BAUD``."""
-    scheme, _, rest = text.partition(":")
-    where, _, number_ = rest.rpartition(":")
-    if (scheme not in URL_SCHEMES or not where or not number_.isdigit()
-            or (scheme != "serial" and int(number_) > 65535)):
-        raise _bad(text, "udp:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or serial:PATH:BAUD "
-                         "(port in [0, 65535])")
+    """A link URL as the daemon's inputs take it (``udpout:HOST:PORT`` ...)."""
+    from ..config import url_problem
+    problem = url_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
     return text
 
 

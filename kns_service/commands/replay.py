@@ -15,6 +15,8 @@ import math
 import sys
 from pathlib import Path
 
+from ..configschema import shipped_or_path
+
 LOG_SUFFIXES = (".bin", ".tlog", ".ulg")
 RECORDING_SUFFIX = ".knsrec"
 
@@ -59,7 +61,9 @@ def replay_flight_log(args) -> dict:
 
     from ..logreplay import (DEFAULT_PROFILE, ReplayOptions, load_fusion_config, replay_log,
                              write_outputs)
-    config_file = args.config or args.profile or DEFAULT_PROFILE
+    # --config: a FusionConfig file or a daemon configuration (name or file); else a profile
+    config_file = (shipped_or_path(args.config, "", "daemon configuration") if args.config
+                   else args.profile or DEFAULT_PROFILE)
     cfg = load_fusion_config(config_file)
     # the records the reader skips are counted and summed up after the replay, not logged
     # one warning each (a foreign or cut-off file then fails in one line)

@@ -57,7 +57,7 @@ class Case:
         return re.sub(r"[^a-z0-9]+", "-", self.what.lower()).strip("-")
 
     def command(self) -> str:
-        return " ".join(["kns", *(a.replace("{logs}", SHARED) if a else "''" for a in self.argv)])
+        return " ".join(["kns", *(a.replace("{logs}", SHARED) for a in self.argv)])
 
 
 MC = ("montecarlo", "--scenario", "paper-gnss", "--out", "out")
