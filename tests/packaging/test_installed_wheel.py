@@ -7,7 +7,7 @@ the replay of a real DataFlash log with the default IMU profile found by name, a
 exit 0 with their outputs written. Nothing can come from the source tree: the shipped
 scenarios, profiles and configurations must be in the wheel.
 
-One environment per session (about 45 s to build and install, then 1.5 min of commands);
+One environment per session (about 45 s to build and install, then 70 s of commands);
 the module runs on one xdist worker, in the group of the other `kns demo` test, because
 the demo listens on the fixed loopback ports of config/loopback*.toml.
 """
@@ -87,7 +87,10 @@ def test_version(kns):
 
 
 def test_montecarlo_finds_its_scenario(kns):
-    _ok(kns("montecarlo", "--scenario", "paper-gnss", "--runs", "4", "--out", "mc", "--quiet"))
+    # one worker process: the other xdist worker meanwhile runs daemon tests that need a core
+    # of their own (and 4 runs in one batch take 40 s instead of 60 s in two)
+    _ok(kns("montecarlo", "--scenario", "paper-gnss", "--runs", "4", "--workers", "1", "--out", "mc",
+            "--quiet"))
     table = json.loads((kns.cwd / "mc" / "table.json").read_text())
     assert table["scenario"] == "paper-gnss" and table["runs"] == 4
 
