@@ -79,6 +79,8 @@ WEEK_S = 604_800
 _IMU, _GNSS, _RVS, _ATT = 0, 1, 2, 3    # event kinds of the flight
 _DEVICE = {_IMU: "imu", _GNSS: "gnss", _RVS: "rvs", _ATT: "ahrs"}
 _HIGHRES_IMU_ACC_GYRO = 0x3F
+PACE_STEP_S = 0.005                     # wall s per wait while pacing to the daemon
+PACE_MAX_HOLD_S = 2.0                   # wall s held at most before pacing gives up (until an output)
 _DISTANCE_MIN_CM = 20
 _DISTANCE_MAX_CM = 65_000               # u16 cm: the radar height beyond 650 m is out of range
 _U16_MAX = 0xFFFF
@@ -165,6 +167,11 @@ class EmulatorConfig:
     reboot_at_s: float | None = None            # simulated s from the start of play: reboot once
     reboot_gap_s: float = 5.0                   # FC s of silence of a reboot
     faults: tuple = ()                          # sim_link.faults.Fault: field-level ones applied here
+    # hold the flight while the daemon's newest ODOMETRY (time_base "fusion": stamped on the
+    # flight controller's clock) is more than this many simulated s behind the samples
+    # played: on a loaded machine a test's flight is slowed, every clock with it, instead
+    # of starved; None: never
+    pace_lag_s: float | None = None
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
@@ -407,6 +414,9 @@ class Emulator:
         self._fc_flight0_s: float | None = None
         self._mono_open: float | None = None
         self._mono_flight0: float | None = None
+        self._peer_t_s: float | None = None      # simulated s of the daemon's newest ODOMETRY
+        self.paced_s = 0.0                       # wall s the flight was held (pace_lag_s)
+        self._pace_given_up = False
         self._t_played_s: float | None = None
         self._device_counts = {"imu": 0, "gnss": 0, "rvs": 0}
         self._window = None
@@ -687,6 +697,7 @@ class Emulator:
                 for t_s, kind, payload in batch:
                     if self._stop.is_set():
                         break
+                    await self._pace(t_s)
                     due = self._mono_flight0 + t_s / self.cfg.speedup
                     now = self._clock()
                     if due > now:
@@ -700,6 +711,26 @@ class Emulator:
                     self._t_played_s = t_s
         finally:
             await nxt
+
+    async def _pace(self, t_s: float) -> None:
+        """Wait while the daemon's outputs lag more than ``pace_lag_s`` behind ``t_s``
+        (simulated s); every clock of the flight stops meanwhile. At most PACE_MAX_HOLD_S at
+        a time: outputs that do not come (a link fault, a quiet daemon) do not stop the
+        flight -- pacing resumes with the next output."""
+        lag_max = self.cfg.pace_lag_s
+        held_here = 0.0
+        while (lag_max is not None and self._peer_t_s is not None and not self._pace_given_up
+               and t_s - self._peer_t_s > lag_max and not self._stop.is_set()):
+            if held_here > PACE_MAX_HOLD_S:
+                self._pace_given_up = True
+                return
+            t0 = self._clock()
+            await self._sleep(PACE_STEP_S)
+            held = self._clock() - t0
+            held_here += held
+            self._mono_open += held
+            self._mono_flight0 += held
+            self.paced_s += held
 
     def _take_batch(self) -> list:
         """The next ``batch_events`` events of the flight (empty at its end); worker thread."""
@@ -777,6 +808,10 @@ class Emulator:
 
     def _handle(self, msg, fc_rx_s: float) -> None:
         name = msg.get_type()
+        if name == "ODOMETRY" and self._fc_flight0_s is not None:
+            t = msg.time_usec * 1e-6 - self._fc_flight0_s
+            self._peer_t_s = t if self._peer_t_s is None else max(self._peer_t_s, t)
+            self._pace_given_up = False
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         key = f"{src[0]}/{src[1]}"
         self.rx_stats["from_peer"][key] = self.rx_stats["from_peer"].get(key, 0) + 1
@@ -1021,6 +1056,7 @@ class Emulator:
             "scenario": self.scenario.name, "seed": cfg.seed, "protocol": cfg.protocol, "speedup": cfg.speedup,
             "target": cfg.target_url, "wall_s": self.wall_s, "cpu_s": self.cpu_s, "motion_start_s": self.hold_s,
             "t_end_s": self.t_end_s, "t_played_s": end, "completed": end >= self.t_end_s - 1.0,
+            "paced_wall_s": self.paced_s,
             "timeline": {"gnss_on_s": tl.gnss_on_s, "gnss_lost_s": lost,
                          "gnss_outage": [[o.start_s, o.duration_s] for o in tl.gnss_outage],
                          "gnss_on_ground": cfg.gnss_on_ground and self.hold_s > 0,

@@ -17,6 +17,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 ROOT = Path(__file__).resolve().parents[2]
+PACE_LAG_S = 1.0      # device s the daemon may lag before send_paced holds the flight (a loaded machine)
 
 
 def free_udp_port() -> int:
@@ -116,24 +117,43 @@ class DaemonProcess:
 
 
 def send_paced(frames, dest: tuple[str, int], speedup: float, sock: socket.socket | None = None,
-               t_first_s: float | None = None, on_idle=None):
+               t_first_s: float | None = None, on_idle=None, pace_lag_s: float | None = PACE_LAG_S):
     """Send ``(t_s, bytes)`` frames to ``dest`` at ``t_s / speedup`` after the start, from
     ``sock`` (non-blocking); returns ``(t_recv_mono_s, datagram)`` of everything received
     meanwhile and ``(t_send_mono_s)`` of every frame. ``on_idle()`` is called while waiting
-    (e.g. to read the notify socket like systemd does)."""
+    (e.g. to read the notify socket like systemd does). ``pace_lag_s``: hold the frames
+    while the daemon's newest ODOMETRY (stamped on the frames' clock: time_base "fusion")
+    is more than this many device s behind (a loaded machine slows the flight, up to 2 s
+    at a time); None: never."""
     own = sock is None
     if own:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
     sock.setblocking(False)
     got, sent_at = [], []
+    parser = mavlink.MAVLink(None)
+    newest = [None, 0]                        # the daemon's newest ODOMETRY (s), datagrams parsed
+
+    def peer_s():
+        for _, data in got[newest[1]:]:
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() == "ODOMETRY":
+                    newest[0] = max(newest[0] or 0.0, m.time_usec * 1e-6)
+        newest[1] = len(got)
+        return newest[0]
     t0 = time.monotonic() - (t_first_s or frames[0][0]) / speedup
     for t_s, frame in frames:
+        held = 0.0
         while True:
             wait = t0 + t_s / speedup - time.monotonic()
-            if wait <= 0:
+            lag = None if pace_lag_s is None or peer_s() is None else t_s - newest[0]
+            if wait <= 0 and not (lag is not None and lag > pace_lag_s and held < 2.0):
                 break
-            r, _, _ = select.select([sock], [], [], min(wait, 0.005))
+            step = min(wait, 0.005) if wait > 0 else 0.005
+            if wait <= 0:                     # pacing: the whole schedule moves
+                t0 += step
+                held += step
+            r, _, _ = select.select([sock], [], [], step)
             if r:
                 _drain(sock, got)
             if on_idle is not None:

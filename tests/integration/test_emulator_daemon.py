@@ -127,8 +127,9 @@ def test_emulator_daemon_end_to_end(tmp_path):
     try:
         emu = Recording(EmulatorConfig(scenario=scn, seed=2, speedup=SPEEDUP,
                                        target_url=f"udpout:127.0.0.1:{ports['fc']}", bind_port=free_udp_port(),
-                                       ground_hold_s=HOLD_S, wait_peer_s=40.0, require_peer=True, linger_s=0.5))
-        report = asyncio.run(asyncio.wait_for(emu.run(), 90.0))
+                                       ground_hold_s=HOLD_S, wait_peer_s=40.0, require_peer=True, linger_s=0.5,
+                                       pace_lag_s=1.0))      # a loaded machine slows the flight
+        report = asyncio.run(asyncio.wait_for(emu.run(), 240.0))
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)

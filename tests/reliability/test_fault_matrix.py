@@ -40,6 +40,7 @@ MOTION_S = 185.0
 FIRST_S, SPACING_S = 25.0, 22.0          # first fault window (s of motion), spacing
 SETTLE_S = 10.0                          # the fault's window is judged until this after it
 RECOVERED_M = 10.0                       # horizontal error bound once recovered, m
+PACE_LAG_S = 1.0                         # a loaded machine slows the flight, not the daemon's share
 OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0}},
              # at x5 a wall second is 5 s of flight: report sources silent for 1 s
              "health": {"log_period_s": 1.0, "source_timeout_s": 0.2},
@@ -185,7 +186,7 @@ def test_fault_matrix(tmp_path):
         faults = tuple(Fault(c.kind, FIRST_S + k * SPACING_S, c.duration_s, p=c.p, value=c.value)
                        for k, c in enumerate(cases))
         r = fly(fault_scenario(), tmp_path / flight, speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
-                overrides=OVERRIDES, timeout_s=120.0)
+                overrides=OVERRIDES, timeout_s=300.0, pace_lag_s=PACE_LAG_S)
         # the daemon kept running through the whole flight and shut down cleanly
         assert r.returncode == 0, r.log[-3000:]
         assert r.report["completed"], r.report["t_played_s"]

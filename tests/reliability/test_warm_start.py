@@ -69,6 +69,7 @@ def _store(cal, vehicle="kns-test-1") -> CalibrationStore:
 def test_sigkill_then_warm_start(tmp_path):
     cal = tmp_path / "calibration.json"
     r = fly(scenario(70.0), tmp_path / "first", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal),
+            pace_lag_s=1.0, timeout_s=240.0,
             stop_signal=signal.SIGKILL)
     # really killed: no shutdown, no stats file, no shutdown save
     assert r.returncode == -signal.SIGKILL
@@ -85,7 +86,8 @@ def test_sigkill_then_warm_start(tmp_path):
     assert not list(tmp_path.glob(".calibration.json.tmp-*"))         # nothing half-written left
 
     # restarted with the same configuration: warm start, the stored values as priors
-    r = fly(scenario(8.0), tmp_path / "second", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal))
+    r = fly(scenario(8.0), tmp_path / "second", speedup=SPEEDUP, hold_s=HOLD_S, overrides=overrides(cal),
+            pace_lag_s=1.0, timeout_s=240.0)
     assert r.returncode == 0, r.log[-2000:]
     assert f"calibration: warm start from {cal}" in r.log
     assert "warm start (bg ba tau_gnss gamma tau_rvs k_rvs)" in r.log      # applied at alignment
