@@ -46,6 +46,7 @@ from numba import njit
 
 from drivers.samples import ImuSample, TimeSync
 
+from .nav.attitude import quat_mul4, rotate4, rotvec_quat4
 from .nav.earth import OMEGA_IE_RADPS, gravity_scalar_mps2, radii_scalar_m
 
 log = logging.getLogger(__name__)
@@ -527,11 +528,14 @@ class OutputPredictor:
 
 @njit(cache=True, error_model="numpy")
 def _carry_forward(nav, bias, rows):
-    """The predictor's integration, in place on nav = (lat_rad, lon_rad, h_m, v_n_mps[3],
-    q_nb[4], omega_b_radps[3]) over the IMU ``rows`` (dtheta_b_rad[3], dv_b_mps[3], dt_s,
-    omega_b_radps[3]) compensated with ``bias`` (gyro rad/s[3], accel m/s^2[3]); radii,
-    gravity and Earth rate at the starting position. omega_b_radps ends as the last
-    compensated rate; q_nb is left unnormalized."""
+    """The predictor's strapdown integration, in place on nav = (lat_rad, lon_rad, h_m
+    geodetic; v_n_mps[3] NED m/s; q_nb[4] body FRD -> NED, scalar first; omega_b_radps[3]
+    body rad/s) over the IMU ``rows`` (dtheta_b_rad[3] and dv_b_mps[3] body-frame
+    increments, dt_s, omega_b_radps[3]) compensated with ``bias`` (gyro rad/s[3], accel
+    m/s^2[3], body frame): attitude by the body and navigation-frame (Earth + transport)
+    rotations, velocity by the specific force in NED plus gravity, Coriolis and transport
+    rate, position trapezoidal; radii, gravity and Earth rate at the starting position.
+    omega_b_radps ends as the last compensated rate; q_nb is left unnormalized."""
     lat, lon, h = nav[0], nav[1], nav[2]
     vn, ve, vd = nav[3], nav[4], nav[5]
     q0, q1, q2, q3 = nav[6], nav[7], nav[8], nav[9]
@@ -551,12 +555,12 @@ def _carry_forward(nav, bias, rows):
         rn, re = r_n + h, r_e + h
         w_en_n, w_en_e, w_en_d = ve / re, -vn / rn, -ve * sin_l / (cos_l * re)
         nx, ny, nz = -(w_ie_n + w_en_n) * dt, -w_en_e * dt, -(w_ie_d + w_en_d) * dt
-        b0, b1, b2, b3 = _qrot(ax, ay, az)
-        m0, m1, m2, m3 = _qmul(q0, q1, q2, q3, b0, b1, b2, b3)
-        a0, a1, a2, a3 = _qrot(nx, ny, nz)
-        q0, q1, q2, q3 = _qmul(a0, a1, a2, a3, m0, m1, m2, m3)
+        b0, b1, b2, b3 = rotvec_quat4(ax, ay, az)
+        m0, m1, m2, m3 = quat_mul4(q0, q1, q2, q3, b0, b1, b2, b3)
+        a0, a1, a2, a3 = rotvec_quat4(nx, ny, nz)
+        q0, q1, q2, q3 = quat_mul4(a0, a1, a2, a3, m0, m1, m2, m3)
         # specific force to NED, gravity, Coriolis and transport
-        fx, fy, fz = _rotate(q0, q1, q2, q3, ux, uy, uz)
+        fx, fy, fz = rotate4(q0, q1, q2, q3, ux, uy, uz)
         cx, cy, cz = 2.0 * w_ie_n + w_en_n, w_en_e, 2.0 * w_ie_d + w_en_d
         cor_n, cor_e, cor_d = cy * vd - cz * ve, cz * vn - cx * vd, cx * ve - cy * vn
         vn1 = vn + fx - cor_n * dt
@@ -569,33 +573,3 @@ def _carry_forward(nav, bias, rows):
     nav[0], nav[1], nav[2] = lat, lon, h
     nav[3], nav[4], nav[5] = vn, ve, vd
     nav[6], nav[7], nav[8], nav[9] = q0, q1, q2, q3
-
-
-@njit(cache=True, error_model="numpy")
-def _qrot(x, y, z):
-    """Quaternion of the rotation vector (x, y, z), rad."""
-    a = math.sqrt(x * x + y * y + z * z)
-    if a < 1e-9:
-        return 1.0, 0.5 * x, 0.5 * y, 0.5 * z
-    s = math.sin(0.5 * a) / a
-    return math.cos(0.5 * a), x * s, y * s, z * s
-
-
-@njit(cache=True, error_model="numpy")
-def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
-    """Hamilton product a * b."""
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
-
-
-@njit(cache=True, error_model="numpy")
-def _rotate(q0, q1, q2, q3, x, y, z):
-    """Vector (x, y, z) rotated by the unit quaternion q (b -> n for q_nb)."""
-    tx = 2.0 * (q2 * z - q3 * y)
-    ty = 2.0 * (q3 * x - q1 * z)
-    tz = 2.0 * (q1 * y - q2 * x)
-    return (x + q0 * tx + q2 * tz - q3 * ty,
-            y + q0 * ty + q3 * tx - q1 * tz,
-            z + q0 * tz + q1 * ty - q2 * tx)

@@ -6,9 +6,13 @@ from frame b to frame a. Euler angles are ``[roll, pitch, yaw]`` (ZYX).
 The functions the filter calls for every realization at every step (skew, quat_mul,
 quat_normalize, quat_to_dcm, rotvec_to_quat) loop over the flattened batch in compiled
 code (numba): on one realization numpy's per-call overhead would be most of their cost.
-Their kernels (``*_rows``, on (N, ...) rows) are also called from other compiled code.
+Their kernels (``*_rows``, on (N, ...) rows) and the scalar kernels :func:`quat_mul4`,
+:func:`rotvec_quat4` and :func:`rotate4` are also called from other compiled code (the
+mechanization, the filter's feedback, the output predictor).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -17,6 +21,15 @@ from numba import njit
 def _rows(a, width: int):
     """``a`` (..., width) as a contiguous (N, width) float array (a view when it can be)."""
     return np.ascontiguousarray(a, dtype=float).reshape(-1, width)
+
+
+def as_batch(a, shape: tuple[int, ...]):
+    """``a`` as a contiguous float array of ``shape`` for a compiled kernel: itself when it
+    is one already, reshaped when it has that many elements, else broadcast (a copy)."""
+    a = np.asarray(a, dtype=float)
+    if a.shape != shape:
+        a = a.reshape(shape) if a.size == math.prod(shape) else np.broadcast_to(a, shape)
+    return np.ascontiguousarray(a)
 
 
 def _broadcast(a, b):
@@ -38,7 +51,8 @@ def skew(v):
 
 @njit(cache=True, error_model="numpy")
 def skew_rows(v, out):
-    """[v x] of each row v (N, 3) into out (N, 3, 3)."""
+    """Cross-product matrix [v x] of each row v (N, 3) into out (N, 3, 3), in v's frame
+    and units."""
     for k in range(v.shape[0]):
         x, y, z = v[k, 0], v[k, 1], v[k, 2]
         out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = 0.0, -z, y
@@ -70,14 +84,33 @@ def quat_mul(p, q):
 
 @njit(cache=True, error_model="numpy")
 def quat_mul_rows(p, q, out):
-    """p * q row by row, (N, 4); out may be p or q."""
+    """Hamilton product p * q row by row (scalar-first, (N, 4)): q_ac of q_ab and q_bc;
+    out may be p or q."""
     for k in range(p.shape[0]):
-        pw, px, py, pz = p[k, 0], p[k, 1], p[k, 2], p[k, 3]
-        qw, qx, qy, qz = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
-        out[k, 0] = pw * qw - px * qx - py * qy - pz * qz
-        out[k, 1] = pw * qx + px * qw + py * qz - pz * qy
-        out[k, 2] = pw * qy - px * qz + py * qw + pz * qx
-        out[k, 3] = pw * qz + px * qy - py * qx + pz * qw
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = quat_mul4(
+            p[k, 0], p[k, 1], p[k, 2], p[k, 3], q[k, 0], q[k, 1], q[k, 2], q[k, 3])
+
+
+@njit(cache=True, error_model="numpy")
+def quat_mul4(a0, a1, a2, a3, b0, b1, b2, b3):
+    """Hamilton product a * b of two scalar-first quaternions given by their components
+    (q_ac of q_ab and q_bc), as a 4-tuple."""
+    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
+            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
+            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
+
+
+@njit(cache=True, error_model="numpy")
+def rotate4(q0, q1, q2, q3, x, y, z):
+    """The vector (x, y, z) of frame b projected to frame a by the unit quaternion q_ab
+    (C_ab v, as a 3-tuple in v's units; b -> n for q_nb)."""
+    tx = 2.0 * (q2 * z - q3 * y)
+    ty = 2.0 * (q3 * x - q1 * z)
+    tz = 2.0 * (q1 * y - q2 * x)
+    return (x + q0 * tx + q2 * tz - q3 * ty,
+            y + q0 * ty + q3 * tx - q1 * tz,
+            z + q0 * tz + q1 * ty - q2 * tx)
 
 
 def quat_conj(q):
@@ -97,7 +130,8 @@ def quat_normalize(q):
 
 @njit(cache=True, error_model="numpy")
 def quat_normalize_rows(q, out):
-    """quat_normalize row by row, (N, 4); out may be q."""
+    """Each row of q (N, 4) divided by its norm, its sign chosen for a non-negative scalar
+    part (the same rotation); out may be q."""
     for k in range(q.shape[0]):
         n = np.sqrt(q[k, 0] * q[k, 0] + q[k, 1] * q[k, 1] + q[k, 2] * q[k, 2]
                     + q[k, 3] * q[k, 3])
@@ -116,7 +150,7 @@ def quat_to_dcm(q):
 
 @njit(cache=True, error_model="numpy")
 def quat_to_dcm_rows(q, out):
-    """quat_to_dcm of each row q (N, 4) into out (N, 3, 3)."""
+    """DCM C_ab (N, 3, 3) of each unit quaternion q_ab (N, 4, scalar first) into out."""
     for k in range(q.shape[0]):
         w, x, y, z = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
         out[k, 0, 0] = w * w + x * x - y * y - z * z
@@ -218,16 +252,25 @@ def rotvec_to_quat(phi):
 
 @njit(cache=True, error_model="numpy")
 def rotvec_to_quat_rows(phi, out):
-    """rotvec_to_quat of each row phi (N, 3) into out (N, 4)."""
+    """Quaternion (N, 4, scalar first) of each rotation vector phi (N, 3, rad) into out:
+    :func:`rotvec_quat4` row by row."""
     for k in range(phi.shape[0]):
-        x, y, z = phi[k, 0], phi[k, 1], phi[k, 2]
-        a2 = x * x + y * y + z * z
-        if a2 < 1e-8:
-            c, s = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0             # s = sin(a/2) / a
-        else:
-            a = np.sqrt(a2)
-            c, s = np.cos(a / 2.0), np.sin(a / 2.0) / a
-        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = c, s * x, s * y, s * z
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = rotvec_quat4(phi[k, 0], phi[k, 1],
+                                                                  phi[k, 2])
+
+
+@njit(cache=True, error_model="numpy")
+def rotvec_quat4(x, y, z):
+    """Quaternion (cos(a/2), sin(a/2)/a (x, y, z)) of the rotation vector (x, y, z) in
+    rad, a = its norm, as a 4-tuple; second-order series below a = 1e-4 rad (exact to
+    round-off there, and finite at zero)."""
+    a2 = x * x + y * y + z * z
+    if a2 < 1e-8:
+        c, s = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0             # s = sin(a/2) / a
+    else:
+        a = np.sqrt(a2)
+        c, s = np.cos(a / 2.0), np.sin(a / 2.0) / a
+    return c, s * x, s * y, s * z
 
 
 def quat_to_rotvec(q):

@@ -22,6 +22,7 @@ from numba import njit
 
 from ..configschema import param
 from . import earth
+from .attitude import as_batch
 from .state_layout import StateLayout
 
 
@@ -89,16 +90,10 @@ def continuous_F(layout: StateLayout, cfg: ErrorModelConfig, C_nb, f_b, omega_ib
     F = np.zeros((B, layout.n_ins, layout.n_ins))
     decay_ba = 0.0 if cfg.accel_bias_drift_sigma_mps2 is not None else 1.0 / cfg.accel_bias_tau_s
     decay_bg = 0.0 if cfg.gyro_bias_drift_sigma_radps is not None else 1.0 / cfg.gyro_bias_tau_s
-    _fill_F(F, _batch(C_nb, (B, 3, 3)), _batch(f_b, (B, 3)), _batch(omega_ib_b, (B, 3)),
-            _batch(lat_rad, (B,)), _batch(h_m, (B,)), _batch(v_n, (B, 3)),
+    _fill_F(F, as_batch(C_nb, (B, 3, 3)), as_batch(f_b, (B, 3)), as_batch(omega_ib_b, (B, 3)),
+            as_batch(lat_rad, (B,)), as_batch(h_m, (B,)), as_batch(v_n, (B, 3)),
             _block_starts(layout.blocks), decay_ba, decay_bg)
     return F
-
-
-def _batch(a, shape):
-    """``a`` as a contiguous float array of ``shape`` (broadcast only when it differs)."""
-    a = np.asarray(a, dtype=float)
-    return np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape))
 
 
 @functools.lru_cache(maxsize=16)
@@ -110,9 +105,13 @@ def _block_starts(blocks: tuple[str, ...]) -> np.ndarray:
 
 @njit(cache=True, error_model="numpy")
 def _fill_F(F, C_nb, f_b, w_b, lat, h, v, starts, decay_ba, decay_bg):
-    """The non-zero blocks of F (zeroed, (B, n_ins, n_ins)) per realization; ``starts``:
-    first state of each block of ``_F_BLOCKS`` (-1: absent); ``decay_*``: 1 / tau of a
-    bias modelled as one Markov process, 0 for a constant one under a drift."""
+    """The non-zero blocks of the INS error dynamics F (zeroed, (B, n_ins, n_ins), units
+    1/s between the states' units) per realization b, the module docstring's equations in
+    NED: from C_nb (body FRD -> NED), the compensated body-frame specific force f_b (m/s^2)
+    and rate w_b (rad/s), geodetic lat (rad), h (m) and the NED velocity v (m/s).
+    ``starts``: first state of each block of ``_F_BLOCKS`` (-1: absent); ``decay_*``: 1 /
+    tau (1/s) of a bias modelled as one Markov process, 0 for a constant one under a
+    drift."""
     dr, dv, dv_h, psi, bg, ba, sg, sa, mg = (starts[0], starts[1], starts[2], starts[3],
                                              starts[4], starts[5], starts[6], starts[7],
                                              starts[8])
@@ -180,7 +179,8 @@ def _fill_F(F, C_nb, f_b, w_b, lat, h, v, starts, decay_ba, decay_bg):
 
 @njit(cache=True, error_model="numpy")
 def _put_skew(F, b, row, col, x, y, z, sign, rows):
-    """F[b, row:row+rows, col:col+3] += sign * [(x, y, z) x] (its first ``rows`` rows)."""
+    """F[b, row:row+rows, col:col+3] += sign * [(x, y, z) x] (its first ``rows`` rows), in
+    the units of (x, y, z)."""
     F[b, row + 0, col + 1] += -sign * z
     F[b, row + 0, col + 2] += sign * y
     F[b, row + 1, col + 0] += sign * z

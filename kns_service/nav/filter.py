@@ -20,7 +20,7 @@ from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
 from .consistency import NisMonitor
-from .attitude import (quat_mul, quat_mul_rows, quat_normalize_rows, quat_to_dcm,
+from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize_rows, quat_to_dcm,
                        rotvec_to_quat_rows)
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
@@ -312,7 +312,7 @@ class NavFilter:
         B = self.B
         v, a, f = np.empty((B, 3)), np.empty((B, 3)), np.empty((B, 3))
         q = np.empty((B, 4))
-        _history_at(ht, ring, self._batch_times(t_s), ACCEL_BASELINE_S, self._hist_v,
+        _history_at(ht, ring, as_batch(t_s, (self.B,)), ACCEL_BASELINE_S, self._hist_v,
                     self._hist_f, self._hist_q, with_attitude, v, a, f, q)
         return (v, a, f, q) if with_attitude else (v, a, f)
 
@@ -324,15 +324,8 @@ class NavFilter:
             return s.lat_rad, s.lon_rad, s.h_m
         ring, ht = hist
         p = np.empty((self.B, 3))
-        _interpolate(ht, ring, self._batch_times(t_s), self._hist_p, p)
+        _interpolate(ht, ring, as_batch(t_s, (self.B,)), self._hist_p, p)
         return p[:, 0], p[:, 1], p[:, 2]
-
-    def _batch_times(self, t_s):
-        """Times t_s as a contiguous float array (B,)."""
-        t = np.asarray(t_s, dtype=float)
-        if t.shape != (self.B,):
-            t = np.broadcast_to(t, (self.B,))
-        return np.ascontiguousarray(t)
 
     def _history(self):
         """(ring indices in time order, their times) of the history buffers, or None
@@ -401,9 +394,9 @@ class NavFilter:
         lat, lon, h = np.empty(B), np.empty(B), np.empty(B)
         v_n, q_nb = np.empty((B, 3)), np.empty((B, 4))
         dq = np.empty((B, 4))
-        psi_max = _feed_back_nav(x, self._nav_starts, _as_batch(s.lat_rad, B),
-                                 _as_batch(s.lon_rad, B), _as_batch(s.h_m, B),
-                                 _as_batch(s.v_n_mps, B, 3), _as_batch(s.q_nb, B, 4),
+        psi_max = _feed_back_nav(x, self._nav_starts, as_batch(s.lat_rad, (B,)),
+                                 as_batch(s.lon_rad, (B,)), as_batch(s.h_m, (B,)),
+                                 as_batch(s.v_n_mps, (B, 3)), as_batch(s.q_nb, (B, 4)),
                                  self._hist_p, self._hist_v, lat, lon, h, v_n, q_nb, dq)
         s.lat_rad, s.lon_rad, s.h_m, s.v_n_mps, s.q_nb = lat, lon, h, v_n, q_nb
         if psi_max > HISTORY_ATTITUDE_CORRECTION_RAD:
@@ -521,8 +514,9 @@ class NavFilter:
 
 @njit(cache=True, error_model="numpy")
 def _bracket(ht, t):
-    """(t clipped to the history's times ht (oldest first) as np.clip does, the index j in
-    ht of the entry before it, the weight of entry j + 1)."""
+    """Where time t (s, the filter's IMU timeline) falls in the history's times ht (s,
+    oldest first): (t clipped to [ht[0], ht[-1]] as np.clip does, the index j in ht of
+    the entry at or before it (at most n - 2), the linear weight of entry j + 1)."""
     n = ht.shape[0]
     if t < ht[0]:
         t = ht[0]
@@ -534,7 +528,9 @@ def _bracket(ht, t):
 
 @njit(cache=True, error_model="numpy")
 def _blend(buf, ring, b, j, w, out):
-    """out = buf[j] (1 - w) + buf[j + 1] w for realization b (j in time order)."""
+    """out = buf[ring[j], b] (1 - w) + buf[ring[j + 1], b] w: a history buffer (n, B, m)
+    of realization b blended between its entries j and j + 1 in time order (``ring``: the
+    ring indices in time order); in the buffer's frame and units."""
     i0, i1 = ring[j], ring[j + 1]
     for c in range(buf.shape[2]):
         out[c] = buf[i0, b, c] * (1.0 - w) + buf[i1, b, c] * w
@@ -542,7 +538,9 @@ def _blend(buf, ring, b, j, w, out):
 
 @njit(cache=True, error_model="numpy")
 def _interpolate(ht, ring, t, buf, out):
-    """out[b] = the history buffer buf (n, B, m) at time t[b] (clipped to the history)."""
+    """out[b] = the history buffer buf (n, B, m) linearly interpolated at time t[b] (s,
+    clipped to the history), in the buffer's frame and units (position_at: lat_rad,
+    lon_rad, h_m)."""
     for b in range(t.shape[0]):
         _, j, w = _bracket(ht, t[b])
         _blend(buf, ring, b, j, w, out[b])
@@ -550,9 +548,11 @@ def _interpolate(ht, ring, t, buf, out):
 
 @njit(cache=True, error_model="numpy")
 def _history_at(ht, ring, t, baseline, hist_v, hist_f, hist_q, with_q, v, a, f, q):
-    """NavFilter.history_at per realization: v, f (and q, normalized) at t[b] clipped to
-    the history; a = the velocity change between the ends of the baseline centred on
-    that time (each clipped again) over their interval."""
+    """NavFilter.history_at per realization b at time t[b] (s, clipped to the history):
+    the INS velocity v (NED m/s), specific force f (NED m/s^2) and, with ``with_q``, the
+    attitude q (q_nb, normalized), linearly interpolated; the kinematic acceleration a
+    (NED m/s^2) = the velocity change between the ends of the ``baseline`` (s) centred on
+    that time (each end clipped again) over their interval."""
     lo, hi = np.empty(3), np.empty(3)
     for b in range(t.shape[0]):
         tb, j, w = _bracket(ht, t[b])
@@ -573,9 +573,11 @@ def _history_at(ht, ring, t, baseline, hist_v, hist_f, hist_q, with_q, v, a, f, 
 @njit(cache=True, error_model="numpy")
 def _record(i, t_s, dt_s, lat, lon, h, v_n, q_nb, dv_sf_n, dth, dv, hist_t, hist_v, hist_f,
             hist_p, hist_q, acc_dth, acc_dv):
-    """History entry i of the IMU interval just integrated: time, velocity, specific force
-    (the interval's specific-force increment / dt), position, attitude; and its increments
-    added to those accumulated for the next covariance propagation."""
+    """History entry i (ring index) of the IMU interval just integrated, for every
+    realization: time t_s (s), NED velocity v_n (m/s), NED specific force (the interval's
+    specific-force increment dv_sf_n (m/s) / dt_s), position (lat, lon rad, h m) and
+    attitude q_nb; and its body-frame increments dth (rad), dv (m/s) added to acc_dth,
+    acc_dv, accumulated for the next covariance propagation."""
     hist_t[i] = t_s
     for b in range(lat.shape[0]):
         for c in range(3):
@@ -588,21 +590,16 @@ def _record(i, t_s, dt_s, lat, lon, h, v_n, q_nb, dv_sf_n, dth, dv, hist_t, hist
             hist_q[i, b, c] = q_nb[b, c]
 
 
-def _as_batch(a, B, width=None):
-    """``a`` as a contiguous float array (B,) or (B, width) (itself when it is one)."""
-    a = np.ascontiguousarray(a, dtype=float)
-    shape = (B,) if width is None else (B, width)
-    return a if a.shape == shape else a.reshape(shape)
-
-
 @njit(cache=True, error_model="numpy")
 def _feed_back_nav(x, starts, lat, lon, h, v_n, q_nb, hist_p, hist_v,
                    lat_out, lon_out, h_out, v_out, q_out, dq):
-    """The error states dr (NED m), dv (or dv_h) and psi of x (B, n) (``starts``: their
-    first indices, -1 absent) moved into the solution: position (radii at the estimate),
-    velocity and attitude C_true = exp([psi x]) C_est (``dq`` the rotation), written to the
-    ``*_out`` arrays; the position and velocity histories shifted by the same amounts.
-    Returns the largest |psi| component (0 without psi)."""
+    """The error states dr (NED m), dv (NED m/s; or dv_h, its horizontal part) and psi (NED
+    rad) of x (B, n) (``starts``: their first indices, -1 absent) moved into the solution
+    (lat, lon rad, h m; v_n NED m/s; q_nb): lat -= dr_N / (R_N + h), lon -= dr_E /
+    ((R_E + h) cos lat), h += dr_D (radii at the estimate), v_n -= dv, C_true =
+    exp([psi x]) C_est (``dq`` (B, 4) receives the rotation's quaternion), written to the
+    ``*_out`` arrays; the position and velocity histories (n, B, 3) shifted by the same
+    amounts in place. Returns the largest |psi| component (rad; 0 without psi)."""
     i_dr, i_dv, i_dvh, i_psi = starts[0], starts[1], starts[2], starts[3]
     B = x.shape[0]
     psi_max = 0.0

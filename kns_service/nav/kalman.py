@@ -20,14 +20,6 @@ def transition(F, dt_s):
     return Phi
 
 
-def discretize(F, q_psd, dt_s):
-    """:func:`transition` of the continuous F (B, n, n), and the process noise Qd = Qc dt
-    (n, n) of a diagonal noise PSD given as its diagonal ``q_psd`` (n,). The neglected Van
-    Loan terms (F Qc + Qc F^T) dt^2 / 2 are below 1e-3 of Qd for propagation intervals of
-    0.1 s and less."""
-    return transition(F, dt_s), np.diag(q_psd * dt_s)
-
-
 def predict(x, P, Phi, Qd):
     """x <- Phi x, P <- Phi P Phi^T + Qd (symmetrized at the next update)."""
     x = (Phi @ x[..., None])[..., 0]
@@ -38,9 +30,10 @@ def predict(x, P, Phi, Qd):
 
 def predict_blocks(x, P, Phi_ins, Phi_static, q_psd, dt_s):
     """Same as :func:`predict` for a block-diagonal transition diag(Phi_ins (B, m, m),
-    Phi_static (r, r)), with Qd = diag(q_psd) dt, q_psd (n,) or (B, n); P is updated in
-    place. A compiled loop over the realizations: (Phi_ins P_ii) Phi_ins^T,
-    (Phi_ins P_ir) Phi_static^T and its transpose, (Phi_static P_rr) Phi_static^T."""
+    Phi_static (r, r)), with the process noise Qd = diag(q_psd) dt of a diagonal noise PSD
+    q_psd (n,) or (B, n) (the neglected Van Loan terms (F Qc + Qc F^T) dt^2 / 2 are below
+    1e-3 of Qd for intervals of 0.1 s and less); P is updated in place. A compiled loop
+    over the realizations (:func:`_predict_blocks`)."""
     B, n = x.shape
     q = np.ascontiguousarray(np.broadcast_to(np.asarray(q_psd, dtype=float), (B, n)))
     x_new = np.empty((B, n))
@@ -52,7 +45,13 @@ def predict_blocks(x, P, Phi_ins, Phi_static, q_psd, dt_s):
 
 @njit(cache=True, error_model="numpy")
 def _predict_blocks(x, P, Phi, Phi_s, q, dt, x_new):
-    # every product as rows of sums of scaled rows (contiguous inner loops)
+    """Per realization b: x_new[b] = diag(Phi[b], Phi_s) x[b] and, in place, P[b] <-
+    diag(Phi[b], Phi_s) P[b] diag(Phi[b], Phi_s)^T + diag(q[b]) dt, as the blocks
+    (Phi P_ii) Phi^T, (Phi P_ir) Phi_s^T and its transpose, (Phi_s P_rr) Phi_s^T. Units
+    are the states' (x (B, n), P (B, n, n), q (B, n) per second, dt s); Phi (B, m, m) is
+    the INS blocks' transition, Phi_s (n - m, n - m) the constant one of the others."""
+    # every product as rows of sums of scaled rows (contiguous inner loops); Phi_s's
+    # zeros skipped (identity but for the GNSS shaping filter)
     B, n = x.shape
     m = Phi.shape[1]
     r = n - m
@@ -175,6 +174,8 @@ def inverse(S):
 
 @njit(cache=True, error_model="numpy")
 def _inverse_small(S, out):
+    """out[b] = S[b]^-1 for (B, m, m) matrices, m = 1, 2 or 3, by cofactors over the
+    determinant (a singular S[b] gives infinities or NaN); the inverse of S's units."""
     m = S.shape[-1]
     for b in range(S.shape[0]):
         A = S[b]

@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from . import earth
-from .attitude import cross, quat_to_dcm
+from .attitude import cross, quat_mul4, quat_to_dcm, rotvec_quat4
 
 
 @dataclass
@@ -55,32 +55,22 @@ class NavState:
 
 @njit(cache=True)
 def _cross_into(a0, a1, a2, b0, b1, b2):
+    """Cross product a x b of two 3-vectors given by their components (one frame), as a
+    3-tuple in the product of their units."""
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-
-
-@njit(cache=True)
-def _quat_of_rotvec(p0, p1, p2):
-    a2 = p0 * p0 + p1 * p1 + p2 * p2
-    if a2 < 1e-8:
-        c, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
-    else:
-        a = np.sqrt(a2)
-        c, k = np.cos(a / 2.0), np.sin(a / 2.0) / a
-    return c, k * p0, k * p1, k * p2
-
-
-@njit(cache=True)
-def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
 
 
 @njit(cache=True)
 def _mechanize(lat, lon, h, v, q, dth, dv, dt, prev_dth, prev_dv, prev_dpos, prev_dvn,
                has_prev, coning, sculling, dv_sf_out):
-    """One interval for every realization, in place (see the module docstring)."""
+    """One IMU interval of ``dt`` s for every realization b, in place (the module
+    docstring's equations): geodetic lat, lon (rad), h (m), NED velocity v (m/s) and the
+    attitude q (q_nb, body FRD -> NED, scalar first, normalized with a non-negative scalar
+    part) from the body-frame increments dth (rad) and dv (m/s), (B, 3). ``prev_*`` hold
+    the previous interval's increments, (lat, h) change and NED velocity change for the
+    two-sample corrections and the mid-interval extrapolation (read when ``has_prev``,
+    then overwritten); ``dv_sf_out`` (B, 3) receives the interval's specific-force
+    velocity increment in NED (m/s, without gravity and Coriolis)."""
     w_e = earth.OMEGA_IE_RADPS
     for b in range(lat.shape[0]):
         t0, t1, t2 = dth[b, 0], dth[b, 1], dth[b, 2]
@@ -143,10 +133,10 @@ def _mechanize(lat, lon, h, v, q, dth, dv, dt, prev_dth, prev_dv, prev_dpos, pre
         v[b, 2] += dvn2
         prev_dvn[b, 0], prev_dvn[b, 1], prev_dvn[b, 2] = dvn0, dvn1, dvn2
         # q <- q(-zeta) * q * q(phi)
-        a = _quat_of_rotvec(-z0, -z1, -z2)
-        bq = _quat_of_rotvec(phi0, phi1, phi2)
-        m = _qmul(qw, qx, qy, qz, bq[0], bq[1], bq[2], bq[3])
-        r = _qmul(a[0], a[1], a[2], a[3], m[0], m[1], m[2], m[3])
+        a = rotvec_quat4(-z0, -z1, -z2)
+        bq = rotvec_quat4(phi0, phi1, phi2)
+        m = quat_mul4(qw, qx, qy, qz, bq[0], bq[1], bq[2], bq[3])
+        r = quat_mul4(a[0], a[1], a[2], a[3], m[0], m[1], m[2], m[3])
         nrm = np.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2 + r[3] ** 2)
         if r[0] < 0.0:
             nrm = -nrm

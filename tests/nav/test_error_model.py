@@ -8,7 +8,7 @@ from kns_service.nav import earth
 from kns_service.nav.attitude import attitude_error_psi, quat_mul, quat_to_dcm, rotvec_to_quat
 from kns_service.nav.error_model import ErrorModelConfig, continuous_F, misalignment_matrix
 from kns_service.nav.filter import FilterConfig, NavFilter
-from kns_service.nav.kalman import discretize
+from kns_service.nav.kalman import transition
 from kns_service.nav.state_layout import StateLayout
 from kns_service.nav.strapdown import NavState, Strapdown
 
@@ -65,7 +65,7 @@ def test_F_matches_mechanization_finite_differences(paper_gnss_trajectory, t0):
                 F = continuous_F(LAYOUT, cfg, quat_to_dcm(s.q_nb)[None], dv[k][None] * rate,
                                  dth[k][None] * rate, np.atleast_1d(s.lat_rad),
                                  np.atleast_1d(s.h_m), s.v_n_mps[None])
-                Phi = discretize(F, np.zeros(LAYOUT.n_ins), 1 / rate)[0][0] @ Phi
+                Phi = transition(F, 1 / rate)[0] @ Phi
             sd.step(dth[k] * (1 + sg) + N @ dth[k] + bias_g / rate,
                     dv[k] * (1 + sa) + bias_a / rate, 1 / rate)
         return sd.state, Phi
@@ -261,3 +261,46 @@ def test_history_interpolation_matches_np_interp(paper_gnss_trajectory, rng):
     lat, lon, h = f.position_at(t_q)
     p_ref = interp(f._hist_p, tc)
     assert np.allclose(np.stack([lat, lon, h], -1), p_ref, rtol=1e-15, atol=1e-9)
+
+
+def test_compiled_history_entry_and_feedback_match_the_numpy_expressions(paper_gnss_trajectory):
+    """NavFilter's compiled history entry (_record) holds the state just integrated, and
+    its compiled feedback (_feed_back_nav) moves dr, dv, psi into the solution and the
+    history as the plain numpy expressions do (attitude by Rodrigues' DCM, not the
+    quaternion kernels)."""
+    from scipy.spatial.transform import Rotation
+    f, _ = _filter_with_history(paper_gnss_trajectory)
+    L, s = f.layout, f.ins.state
+    i = (f._hist_i - 1) % len(f._hist_t)
+    assert f._hist_t[i] == f.t_s
+    assert np.array_equal(f._hist_v[i], s.v_n_mps)
+    assert np.array_equal(f._hist_f[i], f.ins.last_dv_sf_n / 0.01)
+    assert np.array_equal(f._hist_p[i], np.stack([s.lat_rad, s.lon_rad, s.h_m], -1))
+    assert np.array_equal(f._hist_q[i], s.q_nb)
+    s0 = s.copy()
+    hp0, hv0, hq0 = f._hist_p.copy(), f._hist_v.copy(), f._hist_q.copy()
+    x = np.zeros_like(f.x)
+    dr, dv, psi = np.array([[3.0, -2.0, 1.5]]), np.array([[0.1, -0.2, 0.05]]), np.array(
+        [[1e-3, -2e-3, 0.03]])                       # large enough for the history to follow
+    x[:, L["dr"]], x[:, L["dv"]], x[:, L["psi"]] = dr, dv, psi
+    x[:, L["ba"]] = 1e-3
+    f.x = x.copy()
+    f.feedback()
+    s = f.ins.state
+    r_n, r_e = earth.radii_m(s0.lat_rad)
+    d_lat = dr[:, 0] / (r_n + s0.h_m)
+    d_lon = dr[:, 1] / ((r_e + s0.h_m) * np.cos(s0.lat_rad))
+    assert np.allclose(s.lat_rad, s0.lat_rad - d_lat, rtol=0, atol=1e-15)
+    assert np.allclose(s.lon_rad, s0.lon_rad - d_lon, rtol=0, atol=1e-15)
+    assert np.allclose(s.h_m, s0.h_m + dr[:, 2], rtol=0, atol=1e-9)
+    assert np.allclose(s.v_n_mps, s0.v_n_mps - dv, rtol=0, atol=1e-12)
+    R = Rotation.from_rotvec(psi).as_matrix()                # exp([psi x])
+    assert np.allclose(quat_to_dcm(s.q_nb), R @ quat_to_dcm(s0.q_nb), rtol=0, atol=1e-14)
+    assert s.q_nb[0, 0] >= 0 and abs(np.linalg.norm(s.q_nb) - 1.0) < 1e-15
+    held = np.isfinite(f._hist_t)
+    dp = np.stack([d_lat, d_lon, -dr[:, 2]], -1)[None]
+    assert np.allclose(f._hist_p[held], (hp0 - dp)[held], rtol=0, atol=1e-9)
+    assert np.allclose(f._hist_v[held], (hv0 - dv[None])[held], rtol=0, atol=1e-12)
+    assert np.allclose(quat_to_dcm(f._hist_q[held]), R @ quat_to_dcm(hq0[held]), rtol=0,
+                       atol=1e-14)
+    assert np.allclose(f.est.accel_bias_mps2, 1e-3) and np.all(f.x == 0.0)

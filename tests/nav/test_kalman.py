@@ -2,7 +2,7 @@
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from kns_service.nav.kalman import chi2_gate, discretize, guard_covariance, predict, update
+from kns_service.nav.kalman import chi2_gate, guard_covariance, predict, transition, update
 
 
 def _random_spd(rng, n):
@@ -49,12 +49,11 @@ def test_gate_rejects_and_mask_skips(rng):
     assert nis[1] > gate > nis[0]
 
 
-def test_discretize_against_matrix_exponential(rng):
+def test_transition_against_matrix_exponential(rng):
     from scipy.linalg import expm
     F = 0.05 * rng.normal(size=(1, 5, 5))
-    Phi, Qd = discretize(F, np.full(5, 2.0), 0.1)
+    Phi = transition(F, 0.1)
     assert np.allclose(Phi[0], expm(F[0] * 0.1), atol=1e-6)
-    assert np.allclose(Qd, np.eye(5) * 0.2)
 
 
 def test_guard_lifts_indefinite_covariance():

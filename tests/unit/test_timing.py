@@ -216,6 +216,50 @@ def test_output_predictor_matches_the_core_over_the_window(core_in_flight):
     assert np.linalg.norm(moved) > 10.0
 
 
+def test_compiled_predictor_matches_its_equations_in_numpy(core_in_flight):
+    """The output predictor's compiled integration against the same equations in plain
+    numpy, with the attitude as a DCM (C <- exp(-[zeta x]) C exp([phi x]), scipy's
+    rotation-vector exponential) instead of the quaternion kernels."""
+    from scipy.spatial.transform import Rotation
+
+    from kns_service.nav import earth
+    core, later = core_in_flight
+    al = _aligner()
+    for t, s in later:
+        al.predictor.add(t, s)
+    bg, ba = np.array([1e-4, -2e-4, 5e-5]), np.array([0.02, -0.01, 0.03])
+    sol = core.solution()
+    pred = al.predictor.predict(sol, (tuple(bg), tuple(ba)))
+    lat0, lon, h = sol.lat_rad, sol.lon_rad, sol.h_m
+    lat, v = lat0, np.array(sol.v_n_mps)
+    w, x, y, z = sol.q_nb
+    C = Rotation.from_quat([x, y, z, w]).as_matrix()
+    r_n, r_e = (float(r) for r in earth.radii_m(lat0))
+    g = float(earth.gravity_mps2(lat0, h))
+    w_ie = earth.OMEGA_IE_RADPS * np.array([np.cos(lat0), 0.0, -np.sin(lat0)])
+    for _, row in al.predictor._pending:
+        row = np.array(row)
+        dt = row[6]
+        dth, dv = row[:3] - bg * dt, row[3:6] - ba * dt
+        rn, re = r_n + h, r_e + h
+        w_en = np.array([v[1] / re, -v[0] / rn, -v[1] * np.tan(lat0) / re])
+        C = Rotation.from_rotvec(-(w_ie + w_en) * dt).as_matrix() @ C @ \
+            Rotation.from_rotvec(dth).as_matrix()
+        v1 = v + C @ dv - np.cross(2 * w_ie + w_en, v) * dt + np.array([0.0, 0.0, g * dt])
+        lat += 0.5 * (v[0] + v1[0]) * dt / rn
+        lon += 0.5 * (v[1] + v1[1]) * dt / (re * np.cos(lat0))
+        h -= 0.5 * (v[2] + v1[2]) * dt
+        v = v1
+    assert pred.t_s == later[-1][0]
+    e = earth.position_error_ned_m(pred.lat_rad, pred.lon_rad, pred.h_m, lat, lon, h)
+    assert np.linalg.norm(e) < 1e-6
+    assert np.allclose(pred.v_n_mps, v, rtol=0, atol=1e-9)
+    w, x, y, z = pred.q_nb
+    assert np.allclose(Rotation.from_quat([x, y, z, w]).as_matrix(), C, rtol=0, atol=1e-13)
+    assert np.allclose(pred.omega_b_radps, np.array(al.predictor._pending[-1][1][7:]) - bg,
+                       rtol=0, atol=1e-15)
+
+
 def test_rate_holds_while_the_receiver_falls_behind_for_a_while(rng):
     # GIVEN a receiver that falls 0.2 s behind over 2 s and catches up (a busy event loop),
     # twice, in 20 s of a 20x device clock
