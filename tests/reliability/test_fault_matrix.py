@@ -40,7 +40,7 @@ MOTION_S = 185.0
 FIRST_S, SPACING_S = 25.0, 22.0          # first fault window (s of motion), spacing
 SETTLE_S = 10.0                          # the fault's window is judged until this after it
 RECOVERED_M = 10.0                       # horizontal error bound once recovered, m
-PACE_LAG_S = 1.0                         # a loaded machine slows the flight, not the daemon's share
+PACE_LAG_S = None                        # no pacing: a link fault stops the outputs, and a held flight would hold the fault window with it
 OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0}},
              # at x5 a wall second is 5 s of flight: report sources silent for 1 s
              "health": {"log_period_s": 1.0, "source_timeout_s": 0.2},
