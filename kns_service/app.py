@@ -718,7 +718,8 @@ class App:
         while True:
             sol = self.pipeline.core.solution()
             frame = self.pipeline.output.heartbeat(sol.mode if sol is not None else None,
-                                                   bool(sol is not None and sol.valid))
+                                                   bool(sol is not None and sol.valid),
+                                                   bool(sol is not None and sol.gnss_spoofed))
             self._send(self.cfg.output_link, frame, self.clock())
             await asyncio.sleep(period)
 

@@ -15,6 +15,7 @@ from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
 from .aiding.rvs_control import RvsControl
+from .aiding.spoofing import SpoofMonitor, independent_aid
 from .aiding.terrain import FlatTerrain, GridTerrain
 from .configschema import param
 from .modes import ModeConfig, ModeController
@@ -32,11 +33,6 @@ IMU_GAP_ACCEL_MPS2 = 3.0        # specific-force change an IMU gap may hide (1 s
 IMU_GAP_PERIODS = 5.0           # an IMU interval over this many nominal periods is a gap
 IMU_INTERVAL_TOLERANCE = 0.5    # periods: a timeline advance this far from the sample's
                                 # own interval replaces it (lost or late samples)
-# aids independent of GNSS whose agreement with the INS is evidence against a GNSS fix that
-# disagrees (GnssControl: no reset onto it); one counts while its latest update, at most
-# this long ago (fusion s), passed the gate and its windowed NIS is consistent
-INDEPENDENT_AIDS = ("doppler", "drag")
-INDEPENDENT_AID_MAX_AGE_S = 2.0
 INCONSISTENT_NOTICE_S = 10.0    # fusion s an update stays inconsistent before it is announced
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
@@ -119,7 +115,8 @@ class NavSolution:
     radar), each NaN when that update has not run in the last ``TEST_RATIO_MAX_AGE_S``.
     ``age_s``: how much older than a consumer expects the data behind the solution are (the
     transport's delay and the daemon's lag beyond ``output.age_tolerance_s``; fusion-timeline
-    s; :func:`aged` has grown its covariance by what may happen meanwhile)."""
+    s; :func:`aged` has grown its covariance by what may happen meanwhile).
+    ``gnss_spoofed``: the spoofing monitor suspects the receiver (GNSS refused)."""
 
     t_s: float
     mode: str
@@ -139,6 +136,7 @@ class NavSolution:
     tau_gnss_s: float
     test_ratios: tuple[float, float, float, float] = _NO_RATIOS
     age_s: float = 0.0
+    gnss_spoofed: bool = False
 
 
 def quality_from_sigma(sigma_h_m: float) -> int:
@@ -191,7 +189,8 @@ class FusionCore:
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
-                         "time_uncertain": 0, "inconsistent_spells": 0}
+                         "time_uncertain": 0, "inconsistent_spells": 0,
+                         "spoofing_detections": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
@@ -205,7 +204,6 @@ class FusionCore:
         self._last_gnss_resets = 0
         self._reference: tuple[float, AttitudeReference] | None = None   # autopilot's, fusion s
         self._fix: tuple[float, GnssFix] | None = None     # the latest valid fix before alignment
-        self._gnss_suspect = False
         self._inconsistent_since: dict[str, float] = {}    # update name -> fusion s
         self._announced: set[str] = set()
         # (fusion time s, severity, text): what the daemon logs and announces
@@ -404,8 +402,9 @@ class FusionCore:
                 self.filter.ins.state.q_nb = euler_to_quat(np.array([[roll, pitch, yaw]]))
         if attitude is None:
             self.filter.couple_tilt_to_accel_bias()
-        self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown)
-        self.rvs = RvsControl(fcfg, 1, self.terrain)
+        self.spoof = SpoofMonitor(fcfg.spoofing, 1)
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown, monitor=self.spoof)
+        self.rvs = RvsControl(fcfg, 1, self.terrain, monitor=self.spoof)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
@@ -432,11 +431,11 @@ class FusionCore:
                        None if fix.sigma_v_m is None else np.array([fix.sigma_v_m]),
                        None if fix.sigma_vel_mps is None else np.array([fix.sigma_vel_mps]),
                        has_vertical_velocity=has_vz)
-        g = self.gnss
+        g, mon = self.gnss, self.spoof
         was_acquired = bool(g.acquired[0])
-        diverged, suspect = int(g.divergence_resets[0]), int(g.suspect_epochs[0])
-        evidence = self._independent_evidence(t_s)
-        g.handle(self.filter, ep, independent=evidence is not None)
+        diverged = int(g.divergence_resets[0])
+        detections, readmissions = int(mon.detections[0]), int(mon.readmissions[0])
+        g.handle(self.filter, ep, aid=independent_aid(self.filter, t_s))
         resets = int(g.resets[0])
         if not was_acquired or resets != self._last_gnss_resets:
             self.reset_counter += 1                  # position/velocity step: a discontinuity
@@ -445,30 +444,20 @@ class FusionCore:
             self.notices.append((t_s, "warning", (
                 f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
                 f"innovation gate with a good fix, no independent aid; reset to GNSS")))
-        if g.suspect_epochs[0] != suspect and not self._gnss_suspect:
-            self._gnss_suspect = True
+        if mon.detections[0] != detections:
+            self.counters["spoofing_detections"] += 1
             self.notices.append((t_s, "critical", (
-                f"GNSS suspect: {g.reacquire_after} fixes in a row disagree with the INS, "
-                f"which the {evidence} confirms; GNSS not fused")))
-        if g.consecutive_rejections[0] == 0:
-            if self._gnss_suspect:
-                self._gnss_suspect = False
-                self.notices.append((t_s, "info", "GNSS agrees with the INS again: fused"))
+                f"gnss spoofing suspected: {mon.evidence[0]} (onset {mon.onset_s[0]:.1f} s); "
+                f"GNSS refused, KNS's own solution goes on")))
+        if mon.readmissions[0] != readmissions:
+            self.notices.append((t_s, "info", (
+                f"GNSS re-admitted: it agreed with the INS for {mon.cfg.readmit_s:g} s")))
+        if mon.suspected[0]:
+            self.modes.gnss_refused(t_s, mon.evidence[0])
+        elif g.consecutive_rejections[0] == 0:
             self.modes.gnss_fused(t_s)
         else:
-            self.modes.gnss_rejected(t_s, "suspect, disagrees with the " + evidence
-                                     if self._gnss_suspect else "")
-
-    def _independent_evidence(self, t_s: float) -> str | None:
-        """The first aid of INDEPENDENT_AIDS that currently sides with the INS (its latest
-        update recent and inside the gate, its windowed NIS consistent), or None."""
-        f = self.filter
-        for name in INDEPENDENT_AIDS:
-            r = f.test_ratios.get(name)
-            if (r is not None and t_s - r[1] <= INDEPENDENT_AID_MAX_AGE_S and r[0][0] <= 1.0
-                    and not f.nis.inconsistent(name)[0]):
-                return {"doppler": "Doppler velocity", "drag": "rotor-drag velocity"}[name]
-        return None
+            self.modes.gnss_rejected(t_s)
 
     def _push_rvs(self, s, t_s: float) -> None:
         self.counters["rvs"] += 1
@@ -530,7 +519,8 @@ class FusionCore:
             omega_b_radps=tuple(map(float, self._last_omega_b)),
             cov_pos_ned_m2=c_pos, cov_vel_ned_m2ps2=c_vel, cov_att_rad2=c_att,
             reset_counter=self.reset_counter, quality=quality_from_sigma(sigma_h),
-            tau_gnss_s=float(f.est.tau_gnss_s[0]), test_ratios=self._test_ratios())
+            tau_gnss_s=float(f.est.tau_gnss_s[0]), test_ratios=self._test_ratios(),
+            gnss_spoofed=bool(self.spoof.suspected[0]))
 
     def _excess(self) -> dict[str, float]:
         """Per update name, how overconfident it looks (NisMonitor.excess; 1 = consistent)."""

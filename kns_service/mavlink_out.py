@@ -369,6 +369,8 @@ class MavlinkOutput:
             flags |= m.ESTIMATOR_POS_HORIZ_ABS | m.ESTIMATOR_POS_VERT_ABS | m.ESTIMATOR_PRED_POS_HORIZ_ABS
         elif sol.mode == "rvs":
             flags |= m.ESTIMATOR_POS_VERT_AGL
+        if sol.gnss_spoofed:
+            flags |= m.ESTIMATOR_GPS_GLITCH
         sig_h, sig_v = sigma_h_v(sol)
         vel, pos_h, pos_v, hagl = (r if math.isfinite(r) else 0.0 for r in sol.test_ratios)
         return self.mav.estimator_status_encode(
@@ -376,13 +378,16 @@ class MavlinkOutput:
             sig_h if math.isfinite(sig_h) else 0.0, sig_v if math.isfinite(sig_v) else 0.0)
 
     # --- link-level messages -------------------------------------------------------------
-    def heartbeat(self, mode: str | None, valid: bool) -> bytes:
+    def heartbeat(self, mode: str | None, valid: bool, gnss_spoofed: bool = False) -> bytes:
         """HEARTBEAT: our type and component; custom_mode = the mode number (align 0,
         inertial 1, gnss 2, rvs 3); system_status BOOT before alignment, CALIBRATING while
-        aligning, ACTIVE while valid, CRITICAL when invalid after having been valid."""
+        aligning, ACTIVE while valid, CRITICAL when invalid after having been valid or
+        while GNSS spoofing is suspected (navigating on, GNSS refused)."""
         m = mavlink
         if mode is None:
             status = m.MAV_STATE_BOOT
+        elif valid and gnss_spoofed:
+            status = m.MAV_STATE_CRITICAL
         elif valid:
             status = m.MAV_STATE_ACTIVE
         elif mode == "align" and not self.ever_valid:

@@ -45,6 +45,7 @@ class ModeController:
         self.last_rvs_s: float | None = None
         self.last_gnss_rejected_s: float | None = None
         self._gnss_rejected_why = ""
+        self._gnss_spoofed = False
         self.inertial_aid = ""       # what still aids the inertial mode (named in the reason)
 
     def _set(self, t_s: float, new: str, reason: str) -> None:
@@ -64,11 +65,22 @@ class ModeController:
         """A valid GNSS fix was there but not fused (the innovation gate; ``why`` more)."""
         self.last_gnss_rejected_s = t_s
         self._gnss_rejected_why = why
+        self._gnss_spoofed = False
+
+    def gnss_refused(self, t_s: float, why: str) -> None:
+        """A valid GNSS fix refused: the receiver is suspected of being spoofed (``why``)."""
+        self.gnss_rejected(t_s, why)
+        self._gnss_spoofed = True
+        if self.mode == "gnss":             # known refused: no need to wait for the timeout
+            new = "rvs" if self._rvs_fresh(t_s) else "inertial"
+            self._set(t_s, new, self._gnss_lapse(t_s) + ("" if new == "rvs" else self._aid()))
 
     def _gnss_lapse(self, t_s: float) -> str:
         """Why GNSS is not fused: rejected while present, or absent / invalid."""
         rejected = (self.last_gnss_rejected_s is not None
                     and t_s - self.last_gnss_rejected_s <= self.cfg.gnss_timeout_s)
+        if rejected and self._gnss_spoofed:
+            return f"gnss spoofing suspected: {self._gnss_rejected_why}"
         if rejected:
             why = f": {self._gnss_rejected_why}" if self._gnss_rejected_why else ""
             return f"GNSS rejected by the innovation gate > {self.cfg.gnss_timeout_s:g} s{why}"

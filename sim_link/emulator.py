@@ -114,7 +114,8 @@ def ground_hold(scn: Scenario, hold_s: float, *, gnss_on_ground: bool = False) -
         gnss_on_s = 0.0
     timeline = replace(tl, gnss_on_s=gnss_on_s, gnss_lost_s=shift(tl.gnss_lost_s), rvs_on_s=shift(tl.rvs_on_s),
                        gnss_outage=outages,
-                       gnss_fault=tuple(replace(f, start_s=f.start_s + hold_s) for f in tl.gnss_fault))
+                       gnss_fault=tuple(replace(f, start_s=f.start_s + hold_s) for f in tl.gnss_fault),
+                       gnss_threat=tuple(replace(f, start_s=f.start_s + hold_s) for f in tl.gnss_threat))
     rvs = replace(scn.rvs, outages=tuple((s + hold_s, d) for s, d in scn.rvs.outages))
     return replace(scn, trajectory=traj, timeline=timeline, rvs=rvs)
 

@@ -11,6 +11,7 @@ import numpy as np
 from kns_service.aiding.gnss import GnssEpoch
 from kns_service.aiding.gnss_control import GnssControl
 from kns_service.aiding.rvs_control import RvsControl
+from kns_service.aiding.spoofing import SpoofMonitor, independent_aid
 from kns_service.aiding.terrain import FlatTerrain
 from kns_service.nav import earth
 from kns_service.nav.alignment import gyrocompass, level
@@ -37,7 +38,8 @@ class BatchResult:
              vel_sigma_mps, att_sigma_rad (the filter's own 1-sigma), tau_gnss_s,
              tau_rvs_s, gamma_est_rad, gamma_sigma_rad, mode (MODE_CODES)
     nees     block -> (R, B)
-    per_run  pos_at_gnss_on_m, gamma_true_rad, gate_rejected, gnss_resets, and
+    per_run  pos_at_gnss_on_m, gamma_true_rad, gate_rejected, gnss_resets, spoof_detected_s
+             (first detection, NaN: none), spoof_onset_s, spoof_detections, and
              <measurement>_rejected
     """
 
@@ -139,16 +141,18 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
     t_end = t[-1]
     gnss_end = t_end if tl.gnss_lost_s is None else min(t_end, tl.gnss_lost_s - 1e-9)
     gnss_t = _epochs(tl.gnss_on_s, gnss_end, scn.gnss.rate_hz, tl.gnss_outage)
-    gb = gnss.measure(traj, gnss_t)
+    gb = gnss.measure(traj, gnss_t, tl.gnss_threat)
     _apply_gnss_faults(gb, tl.gnss_fault)
     gnss_step = {int(round(tj * rate)): j for j, tj in enumerate(gnss_t)}
+    monitor = SpoofMonitor(fcfg.spoofing, batch)
     rvs_model = rvs_step = rb = rvs_control = None
     if tl.rvs_on_s is not None:
         rvs_model = RvsErrorModel(scn.rvs, batch, rng)
         rvs_t = _epochs(max(tl.rvs_on_s, 1.0), t_end, scn.rvs.rate_hz)
         rb = rvs_model.measure(traj, rvs_t)
         rvs_step = {int(round(tj * rate)): j for j, tj in enumerate(rvs_t)}
-        rvs_control = RvsControl(fcfg, batch, FlatTerrain(scn.rvs.terrain_elevation_m))
+        rvs_control = RvsControl(fcfg, batch, FlatTerrain(scn.rvs.terrain_elevation_m),
+                                 monitor=monitor)
     rec_every = int(round(RECORD_DT_S * rate))
     rec_steps = np.arange(rec_every, n_steps + 1, rec_every)
     R = len(rec_steps)
@@ -163,7 +167,7 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
     nees = {k: np.full((R, batch), np.nan, f32) for k in ("pos", "vel", "att")}
     pos_on = np.full((batch, 3), np.nan)
     filt = NavFilter(fcfg, nav0, dt)
-    control = GnssControl(fcfg, batch)
+    control = GnssControl(fcfg, batch, monitor=monitor)
     L = filt.layout
     vel_block = "dv" if "dv" in L else "dv_h"
     nv = 3 if vel_block == "dv" else 2
@@ -188,8 +192,8 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
                     pos_on = earth.position_error_ned_m(s.lat_rad, s.lon_rad, s.h_m,
                                                         st.lat_rad, st.lon_rad, st.h_m)
                     gnss_started = True
-                control.handle(filt, ep)
-                last_gnss = np.where(ep.valid, t_now, last_gnss)
+                control.handle(filt, ep, aid=independent_aid(filt, t_now))
+                last_gnss = np.where(ep.valid & ~monitor.suspected, t_now, last_gnss)
                 s = filt.ins.state
             j = None if rvs_step is None else rvs_step.get(step)
             if j is not None:
@@ -226,6 +230,8 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
             progress.put(k1 - k0)
     per_run = {"pos_at_gnss_on_m": pos_on, "gate_rejected": filt.counters["gate_rejected"],
                "gnss_resets": control.resets,
+               "spoof_detected_s": monitor.detected_s, "spoof_onset_s": monitor.onset_s,
+               "spoof_detections": monitor.detections,
                "gamma_true_rad": (rvs_model.gamma_a_rad if rvs_model is not None
                                   else np.full((batch, 3), np.nan))}
     per_run.update({k: v for k, v in filt.counters.items() if k.endswith("_rejected")})

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from kns_service.configschema import build_file, param, shipped_names, shipped_or_path
 
 from .sensors import GnssErrorConfig, ImuErrorConfig, RvsErrorConfig
+from .sensors.spoofer import GnssThreat
 from .trajectory import TrajectoryConfig
 
 @dataclass(frozen=True)
@@ -36,6 +37,8 @@ class Timeline:
     gnss_outage: tuple[Outage, ...] = param(default_factory=tuple)
     rvs_on_s: float | None = param(None, min=0.0, unit="s", doc="RVS available from")
     gnss_fault: tuple[GnssFault, ...] = param(default_factory=tuple)
+    gnss_threat: tuple[GnssThreat, ...] = param(default_factory=tuple,
+                                                doc="spoofing and jamming (sim_link/sensors/spoofer.py)")
 
 
 @dataclass(frozen=True)

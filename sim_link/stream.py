@@ -63,7 +63,7 @@ class SimulatedFlight:
     def _gnss(self, source: str):
         rate = self.scenario.gnss.rate_hz
         t_all = np.arange(1, int(self.traj.duration_s * rate) + 1) / rate
-        gb = self.gnss.measure(self.traj, t_all)
+        gb = self.gnss.measure(self.traj, t_all, self.scenario.timeline.gnss_threat)
         for j, t_s in enumerate(t_all):
             if not self.gnss_available(t_s):
                 continue

@@ -6,7 +6,9 @@ import numpy as np
 
 from ..nav.alignment import heading_from_velocity
 from ..nav.attitude import quat_mul, quat_normalize, rotvec_to_quat, wrap_pi
+from ..nav.kalman import chi2_gate
 from .gnss import GnssEpoch, position_measurement, velocity_measurement
+from .spoofing import SpoofConfig, SpoofMonitor
 
 HEADING_ALIGN_MIN_SPEED_MPS = 5.0
 HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
@@ -29,16 +31,18 @@ class GnssControl:
     acquisition after the first is a reset, counted in ``resets``.
 
     A reset after rejected epochs or a gap happens only where no independent aid sides with
-    the INS (``independent`` of :meth:`handle`: e.g. a Doppler velocity fused and
-    consistent) after GNSS and the INS agreed for ``trust_epochs`` fused epochs since the
-    last reset: there the fix that disagrees is suspect, not the INS -- it stays gated
-    out, counted in ``suspect_epochs`` -- and after a gap the next fix goes through the
-    innovation gate like any other. Otherwise persistent rejections mean the solution
-    diverged: the reset is counted in ``divergence_resets``."""
+    the INS (``aid`` of :meth:`handle`: e.g. a Doppler velocity fused and consistent) after
+    GNSS and the INS agreed for ``trust_epochs`` fused epochs since the last reset: there
+    the fix that disagrees is suspect, not the INS, and the spoofing ``monitor``
+    (:class:`SpoofMonitor`) is told; otherwise persistent rejections mean the solution
+    diverged: the reset is counted in ``divergence_resets``. A receiver the monitor
+    suspects is refused -- neither fused nor reset onto, counted in ``refused_epochs`` --
+    its fixes only tested against the INS until the monitor re-admits it."""
 
     def __init__(self, cfg, batch: int, reacquire_after: int = 10,
-                 heading_unknown: bool = False):
+                 heading_unknown: bool = False, monitor: SpoofMonitor | None = None):
         self.cfg = cfg
+        self.monitor = monitor or SpoofMonitor(getattr(cfg, "spoofing", SpoofConfig()), batch)
         self.acquired = np.zeros(batch, bool)
         # heading still to be aligned from GNSS velocity (the vehicle was too slow)
         self.heading_pending = np.full(batch, heading_unknown and cfg.gnss_heading_alignment)
@@ -47,8 +51,9 @@ class GnssControl:
         self.reacquire_after = reacquire_after
         self.last_valid_s = np.full(batch, -np.inf)     # previous valid epoch
         self.forced = np.zeros(batch, bool)             # reset to the next valid fix
-        self.suspect_epochs = np.zeros(batch, int)
+        self.refused_epochs = np.zeros(batch, int)
         self.divergence_resets = np.zeros(batch, int)
+        self.first_rejected_s = np.full(batch, np.nan)  # of the current run of rejections
         self.trust_epochs = 2 * reacquire_after
         self.fused_since_reset = np.zeros(batch, int)   # epochs fused inside the gate
 
@@ -57,20 +62,28 @@ class GnssControl:
         knows the INS coasted unobserved (e.g. over a gap in the IMU data)."""
         self.forced |= np.broadcast_to(mask, self.forced.shape)
 
-    def handle(self, filt, ep: GnssEpoch, independent=None) -> None:
-        """Process one GNSS epoch. ``independent`` (B,) bool: an aid independent of GNSS
-        currently sides with the INS (see the class docstring); None: none does."""
+    def handle(self, filt, ep: GnssEpoch, aid: list | None = None) -> None:
+        """Process one GNSS epoch. ``aid``: per realization, the name of an aid independent
+        of GNSS that currently sides with the INS, or None (see the class docstring)."""
         valid = np.asarray(ep.valid, bool)
-        independent = (np.zeros(filt.B, bool) if independent is None else np.asarray(independent)
-                       ) & (self.fused_since_reset >= self.trust_epochs)
+        mon = self.monitor
+        aid = [None] * filt.B if aid is None else aid
+        independent = (np.array([a is not None for a in aid])
+                       & (self.fused_since_reset >= self.trust_epochs))
         speed_gnss = np.hypot(ep.v_n_mps[:, 0], ep.v_n_mps[:, 1])
         acquire = valid & ~self.acquired
+        refused = valid & self.acquired & mon.suspected
+        if refused.any():
+            back = mon.gnss_agreement(ep.t_s, self._agrees(filt, ep, refused), refused)
+            refused &= ~back
+            self.consecutive_rejections[back] = 0
+        self.refused_epochs += refused
         gap = ep.t_s - self.last_valid_s > self.cfg.gnss_gap_reset_s
         stuck = self.consecutive_rejections >= self.reacquire_after
-        again = valid & self.acquired & (self.forced | ((stuck | gap) & ~independent))
+        again = (valid & self.acquired & ~refused
+                 & (self.forced | ((stuck | gap) & ~independent)))
         self.divergence_resets += again & stuck & ~self.forced
-        self.suspect_epochs += valid & self.acquired & stuck & independent & ~self.forced
-        self.forced &= ~valid
+        self.forced &= ~(valid & ~refused)
         # the alignment compares the two velocity directions: both must be fast enough, or
         # the reset to the fix would leave nothing to compare at the next epoch (only
         # while the heading is pending does the INS speed matter)
@@ -83,9 +96,11 @@ class GnssControl:
         # with the heading unknown the INS velocity has no direction: fuse only at rest
         speed = np.maximum(speed_gnss, speed_ins)
         creeping = self.heading_pending & (speed > HEADING_PENDING_MAX_FUSE_SPEED_MPS)
-        fuse = valid & self.acquired & ~again & ~late_heading & ~creeping
+        fuse = valid & self.acquired & ~again & ~late_heading & ~creeping & ~refused
         if fuse.any():
             self._fuse(filt, ep, fuse)
+            mon.refused_fixes(ep.t_s, self.first_rejected_s, fuse & independent
+                              & (self.consecutive_rejections >= mon.cfg.suspect_after), aid)
         self.resets += again | late_heading
         reset = acquire | again | late_heading
         if reset.any():
@@ -102,10 +117,28 @@ class GnssControl:
         z, H, R = velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
                                        cfg.gnss_use_vertical_velocity)
         rejected |= filt.apply_update("gnss_vel", z, H, R, mask=mask).rejected_gate
+        self.first_rejected_s = np.where(mask & rejected & (self.consecutive_rejections == 0),
+                                         ep.t_s, self.first_rejected_s)
         self.consecutive_rejections = np.where(mask, np.where(rejected,
                                                self.consecutive_rejections + 1, 0),
                                                self.consecutive_rejections)
         self.fused_since_reset += mask & ~rejected
+
+    def _agrees(self, filt, ep, mask) -> np.ndarray:
+        """(B,) whether the fix is inside the position and velocity gates, tested without
+        an update (a refused receiver)."""
+        cfg, L = self.cfg, filt.layout
+        ok = np.ones(filt.B, bool)
+        gate_p = cfg.gate_probability if cfg.gate_probability < 1.0 else 0.9999
+        none = np.zeros(filt.B, bool)
+        if cfg.gnss_use_position and "dr" in L:
+            z, H, R = position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m,
+                                           "gnss_pb" not in L)
+            ok &= filt.apply_update("gnss_pos", z, H, R, mask=none).nis <= chi2_gate(3, gate_p)
+        z, H, R = velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
+                                       cfg.gnss_use_vertical_velocity)
+        ok &= filt.apply_update("gnss_vel", z, H, R, mask=none).nis <= chi2_gate(z.shape[1], gate_p)
+        return ok & mask
 
     def _acquire(self, filt, ep, mask) -> None:
         cfg, L = self.cfg, filt.layout
@@ -157,6 +190,7 @@ class GnssControl:
             # heading still unknown: keep the filter off it until the alignment in motion
             filt.reset_states("psi", 2, 0.0, mask & self.heading_pending)
         self.acquired |= mask
+        self.monitor.gnss_acquired(ep.t_s, mask)
         self.consecutive_rejections[mask] = 0
         self.fused_since_reset[mask] = 0
 

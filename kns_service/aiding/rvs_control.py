@@ -16,8 +16,9 @@ class RvsControl:
     GNSS is not. The paper configuration does not estimate attitude from the RVS: its
     attitude states are frozen in these updates."""
 
-    def __init__(self, cfg, batch: int, terrain):
+    def __init__(self, cfg, batch: int, terrain, monitor=None):
         self.cfg = cfg
+        self.monitor = monitor              # a SpoofMonitor told every Doppler innovation
         self.terrain = terrain
         self.fused = np.zeros(batch, int)
         self.out_of_range = np.zeros(batch, int)
@@ -53,7 +54,28 @@ class RvsControl:
             return use
         z, H, R, speed_ok = doppler_measurement(filt, filt.layout, t_s, vx_a_mps, vz_a_mps,
                                                 self.cfg.doppler)
+        if self.monitor is not None:
+            self._tell_monitor(filt, t_s, z, H, R, use & speed_ok,
+                               np.asarray(gnss_active, bool) & ~self.monitor.suspected)
         fused = filt.apply_update("doppler", z, H, R, mask=use & speed_ok,
                                   frozen=self._frozen()).accepted
         self.fused += fused
         return fused
+
+    def _tell_monitor(self, filt, t_s, z, H, R, used, gnss_fused) -> None:
+        """The Doppler innovation (antenna x, y) turned into the level frame (north, east)
+        through the block of H on the horizontal velocity error, with its covariance."""
+        L = filt.layout
+        block = "dv" if "dv" in L else "dv_h"
+        if block not in L:
+            return
+        filt.propagate_covariance()
+        innov = z - np.einsum("bij,bj->bi", H, filt.x)
+        S = H @ filt.P @ np.swapaxes(H, -1, -2) + R
+        i = L[block].start
+        A = H[:, :, i:i + 2]                                  # d z / d dv_NE (B, 2, 2)
+        ok = np.abs(np.linalg.det(A)) > 1e-6
+        A_inv = np.linalg.inv(np.where(ok[:, None, None], A, np.eye(2)))
+        dv = np.einsum("bij,bj->bi", A_inv, innov)
+        S_l = A_inv @ S @ np.swapaxes(A_inv, -1, -2)
+        self.monitor.velocity_aid("doppler", t_s, dv, S_l, used & ok, gnss_fused)

@@ -32,6 +32,8 @@ def run_bench(args) -> int:
         from ..configschema import ConfigError
         raise ConfigError(f"scenario {scn.name!r} is a multirotor flight: the Monte Carlo bench "
                           "has no rotor-drag model; fly it with kns demo or kns emulate")
+    if args.threats:
+        return _run_threats(args)
     tables, results = [], []
     with_rvs = scn.timeline.rvs_on_s is not None
     for fcfg in filter_configs(args.config, scn, args.belief):
@@ -39,11 +41,38 @@ def run_bench(args) -> int:
                                    show_progress=not args.quiet)
         make_table = rvs_table if with_rvs else gnss_table
         tables.append(make_table(res, scn, fcfg, args.runs, args.seed, wall))
+        tables[-1]["spoofing_alarms"] = int((res.per_run["spoof_detections"] > 0).sum())
         results.append(res)
     paths = write_report(tables, results, scn, args.out)
     print(table_markdown(tables))
+    for t, fcfg in zip(tables, filter_configs(args.config, scn, args.belief)):
+        what = "false alarms: nominal flight" if not scn.timeline.gnss_threat else "detections"
+        print(f"spoofing monitor ({fcfg.mode}): {t['spoofing_alarms']} of {args.runs} runs "
+              f"raised an alarm ({what})")
     print("written: " + ", ".join(str(p) for p in paths))
     return 0
+
+
+def _run_threats(args) -> int:
+    """The spoofing detection bench (sim_link.spoofbench) on the scenario, full filter."""
+    import json
+
+    from sim_link.spoofbench import rows_markdown, run_threat_bench
+
+    scn = args.scenario
+    if scn.timeline.rvs_on_s is None:
+        print(f"note: scenario {scn.name!r} has no RVS: only the INS and the gates judge GNSS")
+    fcfg = filter_configs("full", scn, args.belief)[0]
+    rows = run_threat_bench(scn, fcfg, args.runs, seed=args.seed, workers=args.workers,
+                            show_progress=not args.quiet)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "threats.json").write_text(json.dumps(
+        {"scenario": scn.name, "runs": args.runs, "seed": args.seed, "rows": rows}, indent=1))
+    md = rows_markdown(rows)
+    (args.out / "threats.md").write_text(md + "\n")
+    print(md)
+    print(f"written: {args.out / 'threats.json'}, {args.out / 'threats.md'}")
+    return 0 if all(r["meets_bar"] for r in rows) else 1
 
 
 def register(sub) -> None:
@@ -66,4 +95,7 @@ def register(sub) -> None:
     p.add_argument("--out", type=argtypes.out_dir, required=True,
                    help="report directory (created; checked before the runs)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--threats", action="store_true",
+                   help="the spoofing detection bench: every threat of sim_link.spoofbench "
+                        "on the scenario (GNSS kept on), detection time and maximum error")
     p.set_defaults(func=run_bench)

@@ -15,6 +15,7 @@ import numpy as np
 from ..aiding.drag import DragConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
 from ..aiding.rvs_velocity import DopplerConfig
+from ..aiding.spoofing import SpoofConfig
 from ..configschema import param
 from . import earth
 from .consistency import NisMonitor
@@ -80,6 +81,7 @@ class FilterConfig:
     doppler: DopplerConfig = param(default_factory=DopplerConfig)
     radar_altitude: RadarAltitudeConfig = param(default_factory=RadarAltitudeConfig)
     drag: DragConfig = param(default_factory=DragConfig)
+    spoofing: SpoofConfig = param(default_factory=SpoofConfig)
     model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
     initial: InitialSigma = param(default_factory=InitialSigma)
 

@@ -23,6 +23,9 @@ from scipy.linalg import expm
 from kns_service.nav import earth
 
 from .common import check_non_negative, check_outages, in_outage
+from .spoofer import apparent_time, jamming, offsets
+
+JAM_SEED = 0x4A414D                      # the jamming noise generator's seed
 
 
 @dataclass(frozen=True)
@@ -121,6 +124,8 @@ class GnssErrorModel:
         self._x = rng.standard_normal((b, 3, 2)) * np.array([s, s * self._beta])
         self._t_last_s: float | None = None
         self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        # jamming noise: its own draws, so a threat leaves the nominal errors as they were
+        self._jam_rng = np.random.default_rng(JAM_SEED)
 
     def _advance(self, dt_s: float) -> None:
         if dt_s < 0.0:
@@ -135,9 +140,10 @@ class GnssErrorModel:
         w = self._rng.standard_normal(self._x.shape)
         self._x = self._x @ phi.T + w @ L.T
 
-    def measure(self, traj, t_epochs_s) -> GnssBatch:
+    def measure(self, traj, t_epochs_s, threats=()) -> GnssBatch:
         """GNSS output at the epoch times ``t_epochs_s`` (J,) s along the truth ``traj``
-        (anything with ``state_at``)."""
+        (anything with ``state_at``), under the ``threats`` (:class:`GnssThreat`): their
+        offsets are part of the reported error (``pos_err_ned_m``, ``vel_err_n_mps``)."""
         cfg = self.cfg
         t = np.atleast_1d(np.asarray(t_epochs_s, dtype=float))
         j, b = t.size, self.batch
@@ -147,29 +153,40 @@ class GnssErrorModel:
                 self._advance(t[i] - self._t_last_s)
             self._t_last_s = float(t[i])
             rand[i] = self._x[..., 0]
-        pos_err = self.pos_sys_ned_m + rand
+        jam, lost = jamming(threats, t)
+        d_ned, _ = offsets(threats, t)
+        _, d_rate = offsets(threats, t - cfg.vel_latency_s)
+        t_app = apparent_time(threats, t)
+        pos_err = self.pos_sys_ned_m + rand + d_ned[:, None, :]
+        if (jam > 1.0).any():                    # jamming: extra white noise
+            extra = (jam - 1.0)[:, None, None] * cfg.sigma_pos_rand_m
+            pos_err = pos_err + extra * self._jam_rng.standard_normal((j, b, 3))
 
-        st_p = traj.state_at(t - cfg.pos_latency_s)
+        st_p = traj.state_at(t_app - cfg.pos_latency_s)
         r_n, r_e = earth.radii_m(st_p.lat_rad)
         lat = st_p.lat_rad[:, None] + pos_err[..., 0] / (r_n + st_p.h_m)[:, None]
         lon = st_p.lon_rad[:, None] + pos_err[..., 1] / (
             (r_e + st_p.h_m) * np.cos(st_p.lat_rad))[:, None]
         h = st_p.h_m[:, None] - pos_err[..., 2]
 
-        st_v = traj.state_at(t - cfg.vel_latency_s)
+        st_v = traj.state_at(t_app - cfg.vel_latency_s)
         white = cfg.vel_white_2sigma_mps / 2.0 * self._rng.standard_normal((j, b, 3))
-        vel_err = self.vel_sys_n_mps + white
+        if (jam > 1.0).any():
+            white = white + (cfg.vel_white_2sigma_mps / 2.0 * (jam - 1.0)[:, None, None]
+                             * self._jam_rng.standard_normal((j, b, 3)))
+        vel_err = self.vel_sys_n_mps + white + d_rate[:, None, :]
         v_n = st_v.v_n_mps[:, None, :] + vel_err
 
         sys_h, _, sys_v = cfg.sigma_pos_sys_ned_m
         sr = cfg.sigma_pos_rand_m
-        scatter = np.exp(cfg.sigma_report_variation * self._rng.standard_normal((j, b)))
+        scatter = (np.exp(cfg.sigma_report_variation * self._rng.standard_normal((j, b)))
+                   * jam[:, None])
         sigma_h = np.hypot(sys_h, sr) * scatter
         sigma_v = np.hypot(sys_v, sr) * scatter
         sigma_vel = np.hypot(cfg.vel_sys_2sigma_mps, cfg.vel_white_2sigma_mps) / 2.0 * scatter
 
         ready = np.broadcast_to((t >= cfg.time_to_first_fix_s)[:, None], (j, b))
-        valid = ready & ~in_outage(t, cfg.outages)[:, None]
+        valid = ready & ~(in_outage(t, cfg.outages) | lost)[:, None]
         if cfg.dropout_prob > 0.0:
             valid = valid & (self._rng.random((j, b)) >= cfg.dropout_prob)
         return GnssBatch(t, lat, lon, h, v_n, sigma_h, sigma_v, sigma_vel, ready.copy(),

@@ -1,0 +1,195 @@
+"""GNSS spoofing monitor: evidence independent of GNSS that the fixes are counterfeit, for
+the B realizations of a NavFilter (docs/spoofing.md). Pure computation.
+
+Two tests, each naming its evidence and its estimated onset:
+
+- **Refused fixes** (a jump, a fast drag-off, meaconing): ``suspect_after`` GNSS epochs in a
+  row outside the innovation gate while an independent aid (the Doppler velocity, the
+  rotor-drag velocity) is fused, inside its gate and consistent: the INS is confirmed,
+  the fixes are not. Onset: the first refused epoch.
+- **A pull below the gate** (a slow drag-off the filter follows): while GNSS is fused, the
+  independent velocity aid's innovations, turned into the local level frame, acquire a
+  mean -- the filter's velocity is pulled off the one the aid measures, in a fixed
+  direction (a body-fixed calibration error of the aid turns with the vehicle and averages
+  out). Their exponentially weighted mean ``m`` (time constant ``window_s``) is tested
+  against its own covariance ``V`` (``m <- l m + (1 - l) z``, ``V <- l^2 V + (1 - l)^2 S``):
+  ``g = m^T V^-1 m`` is chi-square with 2 degrees of freedom for white innovations, and
+  the alarm is ``g`` above its ``false_alarm_probability`` quantile. Onset: the last time
+  ``g`` was below 2 (its mean) before the alarm, less a window. Armed only after GNSS has
+  been fused ``arm_after_s`` since its last acquisition (the aid's calibration settles).
+
+A suspected receiver is refused (not fused, not reset onto) until its fixes agree with the
+INS (inside the gates) for ``readmit_s`` without a break.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import chdtri
+
+from ..configschema import param
+
+EVIDENCE_NAMES = {"doppler": "Doppler velocity", "drag": "rotor-drag velocity"}
+MEAN_G = 2.0                       # mean of chi-square(2): "no pull" level for the onset
+INDEPENDENT_AID_MAX_AGE_S = 2.0    # an aid counts while its latest update is this recent
+
+
+@dataclass(frozen=True)
+class SpoofConfig:
+    """The spoofing monitor's tests and the re-admission of GNSS."""
+
+    enabled: bool = param(True, doc="test GNSS against the independent aids")
+    suspect_after: int = param(3, min=1, max=100,
+                               doc="GNSS epochs in a row refused by the gate while an "
+                                   "independent aid confirms the INS -> spoofing suspected")
+    window_s: float = param(20.0, min=1.0, max=600.0, unit="s",
+                            doc="time constant of the pull test's weighted mean")
+    false_alarm_probability: float = param(1e-7, min=1e-15, max=0.1,
+                                           doc="per test of the pull (chi-square 2 dof "
+                                               "tail); set from the nominal Monte Carlo")
+    arm_after_s: float = param(60.0, min=0.0, max=3600.0, unit="s",
+                               doc="the pull test waits this long after a GNSS acquisition")
+    readmit_s: float = param(30.0, min=0.0, max=3600.0, unit="s",
+                             doc="a suspected receiver is fused again after agreeing with "
+                                 "the INS this long")
+
+    @property
+    def threshold(self) -> float:
+        """Alarm level of the pull statistic g."""
+        return float(chdtri(2, self.false_alarm_probability))
+
+
+def independent_aid(filt, t_s: float, names=tuple(EVIDENCE_NAMES)) -> list[str | None]:
+    """Per realization, the first aid of ``names`` that sides with the INS now (its latest
+    update at most INDEPENDENT_AID_MAX_AGE_S old and inside the gate, its windowed NIS
+    consistent), or None."""
+    out: list[str | None] = [None] * filt.B
+    for name in names:
+        r = filt.test_ratios.get(name)
+        if r is None or t_s - r[1] > INDEPENDENT_AID_MAX_AGE_S:
+            continue
+        ok = (r[0] <= 1.0) & ~filt.nis.inconsistent(name)
+        for b in np.flatnonzero(ok):
+            out[b] = out[b] or EVIDENCE_NAMES[name]
+    return out
+
+
+class _Pull:
+    """Weighted mean of one aid's level-frame velocity innovations (B, 2) and its covariance."""
+
+    def __init__(self, batch: int):
+        self.m = np.zeros((batch, 2))
+        self.V = np.zeros((batch, 2, 2))
+        self.t_s = np.full(batch, np.nan)
+        self.quiet_s = np.full(batch, np.nan)       # last time g was at most its mean
+
+    def reset(self, mask) -> None:
+        self.m[mask] = 0.0
+        self.V[mask] = 0.0
+        self.t_s[mask] = np.nan
+        self.quiet_s[mask] = np.nan
+
+    def g(self) -> np.ndarray:
+        det = self.V[:, 0, 0] * self.V[:, 1, 1] - self.V[:, 0, 1] ** 2
+        ok = det > 0.0
+        det = np.where(ok, det, 1.0)
+        m0, m1 = self.m[:, 0], self.m[:, 1]
+        q = (self.V[:, 1, 1] * m0**2 - 2.0 * self.V[:, 0, 1] * m0 * m1
+             + self.V[:, 0, 0] * m1**2) / det
+        return np.where(ok, q, 0.0)
+
+
+class SpoofMonitor:
+    """Spoofing tests for B realizations (see the module docstring)."""
+
+    def __init__(self, cfg: SpoofConfig, batch: int):
+        self.cfg = cfg
+        self.B = batch
+        self.suspected = np.zeros(batch, bool)
+        self.onset_s = np.full(batch, np.nan)          # estimated onset of the current spell
+        self.detected_s = np.full(batch, np.nan)       # first detection
+        self.detections = np.zeros(batch, int)
+        self.readmissions = np.zeros(batch, int)
+        self.evidence: list[str] = [""] * batch
+        self.armed_from_s = np.full(batch, np.inf)     # the pull test's start
+        self._agree_since = np.full(batch, np.nan)
+        self._pulls: dict[str, _Pull] = {}
+        self._threshold = cfg.threshold
+
+    # --- what the controls report -------------------------------------------------------
+    def gnss_acquired(self, t_s: float, mask) -> None:
+        """A GNSS (re)acquisition: the pull test restarts, armed ``arm_after_s`` later."""
+        mask = np.asarray(mask, bool)
+        self.armed_from_s[mask] = t_s + self.cfg.arm_after_s
+        for p in self._pulls.values():
+            p.reset(mask)
+
+    def velocity_aid(self, name: str, t_s: float, dv_l_mps, S_l, used, gnss_fused) -> None:
+        """One update of the aid ``name``: its innovation turned into the local level frame
+        (B, 2) (filter minus aid, m/s; level axes along and across north-east) and its
+        covariance S_l (B, 2, 2), for the realizations ``used``, ``gnss_fused`` (B,) of
+        them fusing GNSS now."""
+        if not self.cfg.enabled:
+            return
+        p = self._pulls.get(name)
+        if p is None:
+            p = self._pulls[name] = _Pull(self.B)
+        use = np.asarray(used, bool) & np.asarray(gnss_fused, bool) & (t_s >= self.armed_from_s)
+        p.reset(~np.asarray(gnss_fused, bool))
+        if not use.any():
+            return
+        dt = np.where(np.isfinite(p.t_s), t_s - p.t_s, 0.0)
+        lam = np.exp(-np.maximum(dt, 0.0) / self.cfg.window_s)
+        first = ~np.isfinite(p.t_s)
+        lam = np.where(first, 1.0 - 1.0 / max(self.cfg.window_s * 10.0, 2.0), lam)
+        u = use[:, None]
+        p.m = np.where(u, lam[:, None] * p.m + (1.0 - lam)[:, None] * dv_l_mps, p.m)
+        p.V = np.where(u[..., None], (lam**2)[:, None, None] * p.V
+                       + ((1.0 - lam) ** 2)[:, None, None] * S_l, p.V)
+        p.t_s = np.where(use, t_s, p.t_s)
+        g = p.g()
+        p.quiet_s = np.where(use & ((g <= MEAN_G) | ~np.isfinite(p.quiet_s)), t_s, p.quiet_s)
+        alarm = use & (g > self._threshold) & ~self.suspected
+        if alarm.any():
+            speed = np.hypot(p.m[:, 0], p.m[:, 1])
+            az = np.degrees(np.arctan2(p.m[:, 1], p.m[:, 0])) % 360.0
+            for b in np.flatnonzero(alarm):
+                self._declare(b, t_s, p.quiet_s[b] - self.cfg.window_s, (
+                    f"the {EVIDENCE_NAMES.get(name, name)} disagrees with GNSS by "
+                    f"{speed[b]:.2f} m/s towards {az[b]:.0f} deg"))
+
+    def refused_fixes(self, t_s: float, first_refused_s, mask, aid: list) -> None:
+        """GNSS epochs refused by the gate ``suspect_after`` times in a row, the first at
+        ``first_refused_s`` (B,), while ``aid`` (per realization, a name or None) confirms
+        the INS: spoofing suspected where ``mask``."""
+        if not self.cfg.enabled:
+            return
+        for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
+            if aid[b]:
+                self._declare(b, t_s, first_refused_s[b], (
+                    f"{self.cfg.suspect_after} fixes in a row outside the innovation gate, "
+                    f"the {aid[b]} confirms the INS"))
+
+    def gnss_agreement(self, t_s: float, agree, mask) -> np.ndarray:
+        """A fix of a suspected receiver, ``agree`` (B,) with the INS (inside the gates), for
+        the realizations ``mask``; returns those re-admitted now (agreeing ``readmit_s``)."""
+        mask = np.asarray(mask, bool) & self.suspected
+        agree = np.asarray(agree, bool)
+        self._agree_since = np.where(mask & agree & ~np.isfinite(self._agree_since), t_s,
+                                     self._agree_since)
+        self._agree_since = np.where(mask & ~agree, np.nan, self._agree_since)
+        back = mask & agree & (t_s - self._agree_since >= self.cfg.readmit_s)
+        self.suspected &= ~back
+        self.readmissions += back
+        self._agree_since[back] = np.nan
+        return back
+
+    def _declare(self, b: int, t_s: float, onset_s: float, evidence: str) -> None:
+        self.suspected[b] = True
+        self.onset_s[b] = onset_s if np.isfinite(onset_s) else t_s
+        if not np.isfinite(self.detected_s[b]):
+            self.detected_s[b] = t_s
+        self.detections[b] += 1
+        self.evidence[b] = evidence
+        self._agree_since[b] = np.nan
