@@ -3,7 +3,7 @@ window of simulated time, applied at two places.
 
 - **Field level** (:class:`SampleFaults`, called by the emulator before it encodes a
   sample): NaN/inf fields, out-of-range values, time stamps going back or jumping ahead,
-  a GNSS position step (spoofing-like), GNSS velocity frozen, an RVS value stuck, an IMU
+  a GNSS position step (spoofing-like), a GNSS drag-off (spoofing), GNSS velocity frozen, an RVS value stuck, an IMU
   gap, a device (the GNSS receiver) disconnected and reconnected.
 - **Byte level** (:class:`FaultProxy`, a loopback UDP proxy between the emulator playing
   the flight controller and the daemon's flight-controller link): packet drop,
@@ -26,9 +26,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from drivers.samples import GnssFix, ImuSample
+import numpy as np
 
+from drivers.samples import GnssFix, ImuSample
 from kns_service.configschema import build, load_toml, param
+
+from .sensors.spoofer import GnssThreat
 
 EARTH_RADIUS_M = 6_371_000.0      # for converting the position step (m) to latitude
 SUPPRESSED = object()             # SampleFaults.apply: the sample is not sent
@@ -52,6 +55,8 @@ FAULT_KINDS: dict[str, tuple[str, str]] = {
     "timestamp_jump": ("emulator", "s the time stamps jump ahead"),
     "gnss_step": ("emulator", "north position offset, m"),
     "gnss_vel_frozen": ("emulator", "-"),
+    "gnss_drag_off": ("emulator", "spoofed offset's final rate towards east, m/s "
+                                  "(reached at 0.5 m/s^2; position and velocity agree)"),
     "rvs_stuck": ("emulator", "-"),
     "imu_gap": ("emulator", "-"),
     "device_disconnect": ("emulator", "-"),
@@ -126,7 +131,7 @@ class SampleFaults:
                 continue
             if f.p < 1.0 and self._rng.random() >= f.p:
                 continue
-            out, dt = self._one(f, device, payload)
+            out, dt = self._one(f, device, payload, t_s)
             if out is not payload or dt:
                 self.applied[f.kind] += 1
             payload, stamp_s = out, stamp_s + dt
@@ -134,7 +139,7 @@ class SampleFaults:
                 break
         return payload, stamp_s
 
-    def _one(self, f: Fault, device: str, x):
+    def _one(self, f: Fault, device: str, x, t_s: float):
         k = f.kind
         if k in ("timestamp_back", "timestamp_jump"):
             return x, -f.value if k == "timestamp_back" else f.value
@@ -155,6 +160,14 @@ class SampleFaults:
                 return replace(x, h_m=f.value), 0.0
             if k == "gnss_step":
                 return replace(x, lat_rad=x.lat_rad + f.value / EARTH_RADIUS_M), 0.0
+            if k == "gnss_drag_off":
+                d, rate = GnssThreat(kind="drag_off", start_s=f.start_s,
+                                     rate_mps=f.value).offset(np.array([t_s]))
+                v = x.v_ned_mps
+                return replace(
+                    x, lat_rad=x.lat_rad + d[0, 0] / EARTH_RADIUS_M,
+                    lon_rad=x.lon_rad + d[0, 1] / (EARTH_RADIUS_M * math.cos(x.lat_rad)),
+                    v_ned_mps=(v[0] + rate[0, 0], v[1] + rate[0, 1], v[2])), 0.0
             if k == "gnss_vel_frozen":
                 held = self._held.setdefault(k, x.v_ned_mps)
                 return replace(x, v_ned_mps=held), 0.0
