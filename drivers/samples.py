@@ -59,7 +59,10 @@ class GnssFix(SampleBase):
     (0 no GPS, 1 no fix, 2 2D, 3 3D, 4 DGPS, 5 RTK float, 6 RTK fixed). ``ready``: the
     receiver is up with a time-tagged solution of at least 2D; ``valid``: the receiver
     marks the solution good. ``t_valid_s`` is the time of validity in the receiver's time
-    scale (see docs/protocols.md per message).
+    scale (see docs/protocols.md per message). ``spoofing_state``: the receiver's own
+    spoofing detection (u-blox NAV-STATUS spoofDetState: 0 unknown or off, 1 none, 2
+    indicated, 3 multiple indications); ``jamming_state``: its jamming monitor (u-blox
+    MON-RF jammingState: 0 unknown, 1 ok, 2 warning, 3 critical); None: not reported.
     """
 
     lat_rad: float
@@ -74,6 +77,8 @@ class GnssFix(SampleBase):
     num_sats: int | None = None
     ready: bool = False
     t_valid_s: float | None = None
+    spoofing_state: int | None = None
+    jamming_state: int | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -33,6 +33,7 @@ IMU_GAP_ACCEL_MPS2 = 3.0        # specific-force change an IMU gap may hide (1 s
 IMU_GAP_PERIODS = 5.0           # an IMU interval over this many nominal periods is a gap
 IMU_INTERVAL_TOLERANCE = 0.5    # periods: a timeline advance this far from the sample's
                                 # own interval replaces it (lost or late samples)
+RECEIVER_SPOOFING_STATES = (2, 3)   # u-blox spoofDetState: spoofing indicated, multiple
 INCONSISTENT_NOTICE_S = 10.0    # fusion s an update stays inconsistent before it is announced
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
@@ -435,6 +436,9 @@ class FusionCore:
         was_acquired = bool(g.acquired[0])
         diverged = int(g.divergence_resets[0])
         detections, readmissions = int(mon.detections[0]), int(mon.readmissions[0])
+        if fix.spoofing_state in RECEIVER_SPOOFING_STATES:
+            mon.receiver_flag(t_s, True, f"the receiver reports spoofing (spoofDetState "
+                                         f"{fix.spoofing_state})")
         g.handle(self.filter, ep, aid=independent_aid(self.filter, t_s))
         resets = int(g.resets[0])
         if not was_acquired or resets != self._last_gnss_resets:

@@ -58,6 +58,7 @@ class ModeController:
 
     def gnss_fused(self, t_s: float) -> None:
         self.last_gnss_s = t_s
+        self._gnss_spoofed = False
         if self.mode in ("inertial", "rvs"):
             self._set(t_s, "gnss", "GNSS valid")
 
@@ -69,11 +70,16 @@ class ModeController:
 
     def gnss_refused(self, t_s: float, why: str) -> None:
         """A valid GNSS fix refused: the receiver is suspected of being spoofed (``why``)."""
+        first = not self._gnss_spoofed
         self.gnss_rejected(t_s, why)
         self._gnss_spoofed = True
         if self.mode == "gnss":             # known refused: no need to wait for the timeout
             new = "rvs" if self._rvs_fresh(t_s) else "inertial"
             self._set(t_s, new, self._gnss_lapse(t_s) + ("" if new == "rvs" else self._aid()))
+        elif first and self.mode in ("rvs", "inertial"):
+            # GNSS already left (rejected): the reason is now known -- a transition to the
+            # same mode records it
+            self.transitions.append(Transition(t_s, self.mode, self.mode, self._gnss_lapse(t_s)))
 
     def _gnss_lapse(self, t_s: float) -> str:
         """Why GNSS is not fused: rejected while present, or absent / invalid."""

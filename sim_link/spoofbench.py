@@ -56,7 +56,7 @@ def case_row(case: ThreatCase, res) -> dict:
     t = res.t_s
     e_h = np.hypot(res.pos_err_ned_m[..., 0], res.pos_err_ned_m[..., 1])     # (R, B)
     after = (t >= case.threat.start_s) & (t <= case.threat.start_s + AFTER_S)
-    before = (t >= case.threat.start_s - 100.0) & ~after
+    before = (t >= case.threat.start_s - 100.0) & (t < case.threat.start_s)
     det = res.spoof_detected_s - case.threat.start_s
     detected = np.isfinite(det) & (det >= 0.0)
     early = np.isfinite(det) & (det < 0.0)

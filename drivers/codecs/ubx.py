@@ -1,4 +1,6 @@
-"""u-blox UBX codec: NAV-PVT -> GnssFix (pyubx2 unpacks; framing and checksum are ours)."""
+"""u-blox UBX codec: NAV-PVT -> GnssFix, with the receiver's latest spoofing (NAV-STATUS
+spoofDetState) and jamming (MON-RF jammingState) indications (pyubx2 unpacks; framing and
+checksum are ours)."""
 
 from __future__ import annotations
 
@@ -16,6 +18,8 @@ from drivers.validation import Limits, admit
 
 _SYNC = b"\xb5\x62"
 _NAV_PVT = (0x01, 0x07)
+_NAV_STATUS = (0x01, 0x03)
+_MON_RF = (0x0A, 0x38)
 _NAV_PVT_LEN = 92  # payload bytes
 _HEADER_LEN = 6  # sync (2), class, id, payload length (2, little-endian)
 _CK_LEN = 2  # CK_A, CK_B
@@ -72,6 +76,8 @@ class UbxCodec:
         self.frames_admitted = 0
         self._deframer = _UbxDeframer(source, self.counters)
         self._sample_source = f"{source}/NAV-PVT"
+        self.spoofing_state: int | None = None      # latest NAV-STATUS spoofDetState
+        self.jamming_state: int | None = None       # latest MON-RF jammingState (worst block)
 
     @property
     def pending_bytes(self) -> int:
@@ -83,7 +89,11 @@ class UbxCodec:
         out: list[GnssFix] = []
         for frame in self._deframer.push(data):
             self.frames_admitted += 1
-            if (frame[2], frame[3]) != _NAV_PVT:
+            kind = (frame[2], frame[3])
+            if kind in (_NAV_STATUS, _MON_RF):
+                self._status(frame, kind)
+                continue
+            if kind != _NAV_PVT:
                 self.counters.reject(self.source, Reason.IGNORED)
                 continue
             try:
@@ -112,9 +122,24 @@ class UbxCodec:
                 num_sats=m.numSV,
                 ready=bool(m.validTime) and fix_type >= 2,
                 t_valid_s=t_s,
+                spoofing_state=self.spoofing_state,
+                jamming_state=self.jamming_state,
             )
             admit(out, fix, self.limits, self.counters)
         return out
+
+    def _status(self, frame: bytearray, kind) -> None:
+        """Keep the spoofing / jamming indication of a NAV-STATUS / MON-RF frame."""
+        try:
+            m = UBXReader.parse(bytes(frame))
+        except (UBXParseError, UBXMessageError, UBXTypeError):
+            self.counters.reject(self.source, Reason.UNKNOWN_MESSAGE)
+            return
+        if kind == _NAV_STATUS:
+            self.spoofing_state = int(m.spoofDetState)
+        else:
+            states = [int(getattr(m, f"jammingState_{i + 1:02d}", 0)) for i in range(m.nBlocks)]
+            self.jamming_state = max(states, default=0)
 
 
 def encode_nav_pvt(fix: GnssFix, *, year: int = 2024, month: int = 1, day: int = 1) -> bytes:

@@ -54,6 +54,10 @@ class GnssControl:
         self.refused_epochs = np.zeros(batch, int)
         self.divergence_resets = np.zeros(batch, int)
         self.first_rejected_s = np.full(batch, np.nan)  # of the current run of rejections
+        self.consecutive_pos_rejections = np.zeros(batch, int)
+        # the independent aid siding with the INS at the first rejection of the run: a pull
+        # of the filter by the refused fixes may make the aid look inconsistent afterwards
+        self._aid_at_first: list = [None] * batch
         self.trust_epochs = 2 * reacquire_after
         self.fused_since_reset = np.zeros(batch, int)   # epochs fused inside the gate
 
@@ -77,6 +81,7 @@ class GnssControl:
             back = mon.gnss_agreement(ep.t_s, self._agrees(filt, ep, refused), refused)
             refused &= ~back
             self.consecutive_rejections[back] = 0
+            self.consecutive_pos_rejections[back] = 0
         self.refused_epochs += refused
         gap = ep.t_s - self.last_valid_s > self.cfg.gnss_gap_reset_s
         stuck = self.consecutive_rejections >= self.reacquire_after
@@ -99,8 +104,12 @@ class GnssControl:
         fuse = valid & self.acquired & ~again & ~late_heading & ~creeping & ~refused
         if fuse.any():
             self._fuse(filt, ep, fuse)
-            mon.refused_fixes(ep.t_s, self.first_rejected_s, fuse & independent
-                              & (self.consecutive_rejections >= mon.cfg.suspect_after), aid)
+            for b in np.flatnonzero(fuse & (self.consecutive_rejections == 1)):
+                self._aid_at_first[b] = aid[b] if independent[b] else None
+            # a run of refused positions (a velocity alone is refused in hard manoeuvres)
+            run = ((self.consecutive_pos_rejections >= mon.cfg.suspect_after)
+                   | (self.consecutive_rejections >= self.reacquire_after))
+            mon.refused_fixes(ep.t_s, self.first_rejected_s, fuse & run, self._aid_at_first)
         self.resets += again | late_heading
         reset = acquire | again | late_heading
         if reset.any():
@@ -114,6 +123,9 @@ class GnssControl:
             z, H, R = position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m,
                                            "gnss_pb" not in L)
             rejected |= filt.apply_update("gnss_pos", z, H, R, mask=mask).rejected_gate
+            self.consecutive_pos_rejections = np.where(
+                mask, np.where(rejected, self.consecutive_pos_rejections + 1, 0),
+                self.consecutive_pos_rejections)
         z, H, R = velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
                                        cfg.gnss_use_vertical_velocity)
         rejected |= filt.apply_update("gnss_vel", z, H, R, mask=mask).rejected_gate
@@ -192,6 +204,7 @@ class GnssControl:
         self.acquired |= mask
         self.monitor.gnss_acquired(ep.t_s, mask)
         self.consecutive_rejections[mask] = 0
+        self.consecutive_pos_rejections[mask] = 0
         self.fused_since_reset[mask] = 0
 
 

@@ -3,8 +3,9 @@ the B realizations of a NavFilter (docs/spoofing.md). Pure computation.
 
 Two tests, each naming its evidence and its estimated onset:
 
-- **Refused fixes** (a jump, a fast drag-off, meaconing): ``suspect_after`` GNSS epochs in a
-  row outside the innovation gate while an independent aid (the Doppler velocity, the
+- **Refused fixes** (a jump, a fast drag-off, meaconing): ``suspect_after`` GNSS positions
+  in a row outside the innovation gate (or as many epochs as make GnssControl consider a
+  reset; a velocity alone is refused in hard manoeuvres) while an independent aid (the Doppler velocity, the
   rotor-drag velocity) is fused, inside its gate and consistent: the INS is confirmed,
   the fixes are not. Onset: the first refused epoch.
 - **A pull below the gate** (a slow drag-off the filter follows): while GNSS is fused, the
@@ -41,7 +42,7 @@ class SpoofConfig:
 
     enabled: bool = param(True, doc="test GNSS against the independent aids")
     suspect_after: int = param(3, min=1, max=100,
-                               doc="GNSS epochs in a row refused by the gate while an "
+                               doc="GNSS positions in a row refused by the gate while an "
                                    "independent aid confirms the INS -> spoofing suspected")
     window_s: float = param(20.0, min=1.0, max=600.0, unit="s",
                             doc="time constant of the pull test's weighted mean")
@@ -168,8 +169,17 @@ class SpoofMonitor:
         for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
             if aid[b]:
                 self._declare(b, t_s, first_refused_s[b], (
-                    f"{self.cfg.suspect_after} fixes in a row outside the innovation gate, "
+                    f"fixes in a row outside the innovation gate, "
                     f"the {aid[b]} confirms the INS"))
+
+    def receiver_flag(self, t_s: float, mask, evidence: str) -> None:
+        """The receiver itself reports spoofing where ``mask``: suspected now (and not
+        re-admitted while it does)."""
+        if not self.cfg.enabled:
+            return
+        self._agree_since[np.asarray(mask, bool)] = np.nan
+        for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
+            self._declare(b, t_s, t_s, evidence)
 
     def gnss_agreement(self, t_s: float, agree, mask) -> np.ndarray:
         """A fix of a suspected receiver, ``agree`` (B,) with the INS (inside the gates), for

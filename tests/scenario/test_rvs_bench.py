@@ -41,7 +41,9 @@ def test_gnss_outage_modes_reset_and_recovery():
     assert np.all(mode[(t > 200) & (t < 449)] == MODE_CODES["gnss"])
     assert np.all(mode[(t > 455) & (t < 749)] == MODE_CODES["rvs"])
     assert np.all(mode[t > 752] == MODE_CODES["gnss"])
-    assert np.all(res.gnss_resets == 1)                     # the return is one counted reset
+    # the Doppler kept the INS consistent: the returning fixes go through the innovation gate
+    # (no reset onto them, as in the fusion core), and nothing is taken for spoofing
+    assert np.all(res.gnss_resets == 0) and np.all(res.spoof_detections == 0)
     back = np.searchsorted(t, 760.0)                        # 10 s after GNSS returns
     assert np.linalg.norm(res.pos_err_ned_m[back], axis=-1).max() < 5.0
     during = np.linalg.norm(res.pos_err_ned_m[np.searchsorted(t, 749.0), :, :2], axis=-1)
