@@ -6,9 +6,10 @@ import numpy as np
 
 from ..nav.alignment import heading_from_velocity
 from ..nav.attitude import quat_mul, quat_normalize, rotvec_to_quat, wrap_pi
+from ..nav.filter import REFERENCE_GATE_PROBABILITY
 from ..nav.kalman import chi2_gate
 from .gnss import GnssEpoch, position_measurement, velocity_measurement
-from .spoofing import SpoofConfig, SpoofMonitor
+from .spoofing import SpoofMonitor
 
 HEADING_ALIGN_MIN_SPEED_MPS = 5.0
 HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
@@ -42,7 +43,7 @@ class GnssControl:
     def __init__(self, cfg, batch: int, reacquire_after: int = 10,
                  heading_unknown: bool = False, monitor: SpoofMonitor | None = None):
         self.cfg = cfg
-        self.monitor = monitor or SpoofMonitor(getattr(cfg, "spoofing", SpoofConfig()), batch)
+        self.monitor = monitor or SpoofMonitor(cfg.spoofing, batch)
         self.acquired = np.zeros(batch, bool)
         # heading still to be aligned from GNSS velocity (the vehicle was too slow)
         self.heading_pending = np.full(batch, heading_unknown and cfg.gnss_heading_alignment)
@@ -141,7 +142,8 @@ class GnssControl:
         an update (a refused receiver)."""
         cfg, L = self.cfg, filt.layout
         ok = np.ones(filt.B, bool)
-        gate_p = cfg.gate_probability if cfg.gate_probability < 1.0 else 0.9999
+        gate_p = (cfg.gate_probability if cfg.gate_probability < 1.0
+                  else REFERENCE_GATE_PROBABILITY)
         none = np.zeros(filt.B, bool)
         if cfg.gnss_use_position and "dr" in L:
             z, H, R = position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m,
