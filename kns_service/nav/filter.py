@@ -8,9 +8,11 @@ clock; time is the IMU timeline handed in.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ..aiding.drag import DragConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
@@ -19,10 +21,11 @@ from ..aiding.spoofing import SpoofConfig
 from ..configschema import param
 from . import earth
 from .consistency import NisMonitor
-from .attitude import quat_mul, quat_normalize, rotvec_to_quat, quat_to_dcm
+from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize_rows, quat_to_dcm,
+                       rotvec_to_quat_rows)
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
-from .kalman import chi2_gate, discretize, guard_covariance, predict_blocks, update
+from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
 
@@ -156,7 +159,10 @@ class NavFilter:
         # what the GNSS latency is reset to at an in-motion heading alignment (value s,
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
-        self._feedback_idx = self.layout.feedback_indices()
+        self._feedback_idx = np.array(self.layout.feedback_indices(), dtype=np.int64)
+        self._nav_starts = np.array([self.layout[b].start if b in self.layout else -1
+                                     for b in ("dr", "dv", "dv_h", "psi")])
+        self._block_indices: dict[tuple, list[int]] = {}      # blocks -> their states
         self._gyro_N = None               # estimated gyro misalignment matrix, once learnt
         self._cov_dt_s = 1.0 / cfg.cov_rate_hz
         self._static_phi = {}                 # interval -> constant transition
@@ -170,6 +176,8 @@ class NavFilter:
         self._hist_q = np.zeros((n_hist, B, 4))    # q_nb
         self._hist_t = np.full(n_hist, -np.inf)
         self._hist_i = 0
+        self._hist_order_at = -1          # _hist_i at which _hist_order was found
+        self._hist_order = None
         self.counters = {"gate_rejected": np.zeros(B, int), "updates": np.zeros(B, int)}
         # latest innovation test ratio per update name: (NIS / gate threshold (B,), t_s)
         self.test_ratios: dict[str, tuple[np.ndarray, float]] = {}
@@ -219,10 +227,11 @@ class NavFilter:
         C_nb = quat_to_dcm(s.q_nb)
         F = continuous_F(self.layout, self.cfg.model, C_nb, f_b, w_b,
                          s.lat_rad, s.h_m, s.v_n_mps)
-        Phi, _ = discretize(F, self.q_psd[: self.layout.n_ins], T)
+        Phi = transition(F, T)
         q = self.q_psd
         if "psi" in self.layout:
-            q = np.broadcast_to(q, (self.B, self.layout.n)).copy()
+            q = np.empty((self.B, self.layout.n))
+            q[:] = self.q_psd
             q[:, self.layout["psi"]] += rate_attitude_psd(self.layout, self.cfg.model, C_nb, w_b)
         return Phi, q
 
@@ -282,17 +291,13 @@ class NavFilter:
         dth, dv = self.compensate(dtheta_b_rad, dv_b_mps, dt_s)
         s = self.ins.step(dth, dv, dt_s)
         self.t_s += dt_s
-        i = self._hist_i % len(self._hist_t)
-        self._hist_t[i] = self.t_s
-        self._hist_v[i] = s.v_n_mps
-        self._hist_f[i] = self.ins.last_dv_sf_n / dt_s
-        self._hist_p[i, :, 0], self._hist_p[i, :, 1], self._hist_p[i, :, 2] = (
-            s.lat_rad, s.lon_rad, s.h_m)
-        self._hist_q[i] = s.q_nb
+        _record(self._hist_i % len(self._hist_t), self.t_s, float(dt_s), s.lat_rad, s.lon_rad,
+                s.h_m, s.v_n_mps, s.q_nb, self.ins.last_dv_sf_n,
+                np.ascontiguousarray(dth), np.ascontiguousarray(dv), self._hist_t,
+                self._hist_v, self._hist_f, self._hist_p, self._hist_q, self._acc_dth,
+                self._acc_dv)
         self._hist_i += 1
         self._acc_t += dt_s
-        self._acc_dth += dth
-        self._acc_dv += dv
         if self._acc_t >= self._cov_dt_s - 1e-9:
             self.propagate_covariance()
         return s
@@ -305,12 +310,13 @@ class NavFilter:
         if hist is None:                                      # just reset: the present only
             s, zero = self.ins.state, np.zeros((self.B, 3))
             return (s.v_n_mps, zero, zero, s.q_nb) if with_attitude else (s.v_n_mps, zero, zero)
-        at, t = self._interpolator(hist, t_s)
-        at_lo, t_lo = self._interpolator(hist, t - 0.5 * ACCEL_BASELINE_S)
-        at_hi, t_hi = self._interpolator(hist, t + 0.5 * ACCEL_BASELINE_S)
-        a = (at_hi(self._hist_v) - at_lo(self._hist_v)) / (t_hi - t_lo)[:, None]
-        out = (at(self._hist_v), a, at(self._hist_f))
-        return out + (quat_normalize(at(self._hist_q)),) if with_attitude else out
+        ring, ht = hist
+        B = self.B
+        v, a, f = np.empty((B, 3)), np.empty((B, 3)), np.empty((B, 3))
+        q = np.empty((B, 4))
+        _history_at(ht, ring, as_batch(t_s, (self.B,)), ACCEL_BASELINE_S, self._hist_v,
+                    self._hist_f, self._hist_q, with_attitude, v, a, f, q)
+        return (v, a, f, q) if with_attitude else (v, a, f)
 
     def position_at(self, t_s):
         """INS (lat_rad, lon_rad, h_m) at times t_s (B,), from the IMU-rate history."""
@@ -318,27 +324,26 @@ class NavFilter:
         if hist is None:
             s = self.ins.state
             return s.lat_rad, s.lon_rad, s.h_m
-        p = self._interpolator(hist, t_s)[0](self._hist_p)
+        ring, ht = hist
+        p = np.empty((self.B, 3))
+        _interpolate(ht, ring, as_batch(t_s, (self.B,)), self._hist_p, p)
         return p[:, 0], p[:, 1], p[:, 2]
 
     def _history(self):
         """(ring indices in time order, their times) of the history buffers, or None
-        while fewer than two entries are held (just reset)."""
-        n = len(self._hist_t)
-        order = (np.arange(n) + self._hist_i) % n            # oldest first
-        ring = order[np.isfinite(self._hist_t[order])]
-        return (ring, self._hist_t[ring]) if len(ring) >= 2 else None
+        while fewer than two entries are held (just reset); found once per entry."""
+        if self._hist_order_at != self._hist_i:
+            n = len(self._hist_t)
+            order = (np.arange(n) + self._hist_i) % n            # oldest first
+            ring = order[np.isfinite(self._hist_t[order])]
+            self._hist_order = (ring, self._hist_t[ring]) if len(ring) >= 2 else None
+            self._hist_order_at = self._hist_i
+        return self._hist_order
 
-    def _interpolator(self, hist, t_s):
-        """(interpolate, t): ``interpolate(buffer)`` gives the buffer's value at times t_s
-        (B,), clipped to the history as ``t``, from the two bracketing entries of each
-        realization (found once for every buffer)."""
-        ring, ht = hist
-        t = np.clip(np.asarray(t_s, dtype=float), ht[0], ht[-1])
-        j = np.clip(np.searchsorted(ht, t) - 1, 0, len(ht) - 2)
-        w = ((t - ht[j]) / (ht[j + 1] - ht[j]))[:, None]
-        i0, i1, b = ring[j], ring[j + 1], np.arange(self.B)
-        return (lambda h: h[i0, b] * (1 - w) + h[i1, b] * w), t
+    def _forget_history(self) -> None:
+        """Empty the history (after a reset of the solution)."""
+        self._hist_t[:] = -np.inf
+        self._hist_order_at = -1
 
     # --- updates ------------------------------------------------------------------
     def apply_update(self, name, innov, H, R, mask=None, gate=True,
@@ -348,14 +353,15 @@ class NavFilter:
         self.propagate_covariance()
         innov = innov - np.einsum("bij,bj->bi", H, self.x)
         thr = chi2_gate(innov.shape[1], self.cfg.gate_probability) if gate else None
-        idx = [i for b in frozen if b in self.layout
-               for i in range(self.layout[b].start, self.layout[b].stop)]
-        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask, idx)
+        self.x, self.P, nis, acc = update(self.x, self.P, innov, H, R, thr, mask,
+                                          self._state_indices(tuple(frozen)))
         self.P = guard_covariance(self.P)
         considered = np.ones(self.B, bool) if mask is None else mask
         rejected = considered & ~acc
         self.counters["gate_rejected"] += rejected
-        per_source = self.counters.setdefault(f"{name}_rejected", np.zeros(self.B, int))
+        per_source = self.counters.get(f"{name}_rejected")
+        if per_source is None:
+            per_source = self.counters[f"{name}_rejected"] = np.zeros(self.B, int)
         per_source += rejected
         self.counters["updates"] += acc
         self._test_ratio(name, nis, innov.shape[1], thr, considered)
@@ -363,42 +369,42 @@ class NavFilter:
         self.feedback()
         return UpdateStatus(name, innov, nis, acc, rejected)
 
+    def _state_indices(self, blocks) -> list[int]:
+        """Indices of the states of those ``blocks`` that the layout has."""
+        idx = self._block_indices.get(blocks)
+        if idx is None:
+            L = self.layout
+            idx = self._block_indices[blocks] = [i for b in blocks if b in L
+                                                 for i in range(L[b].start, L[b].stop)]
+        return idx
+
     def _test_ratio(self, name, nis, dof, thr, considered) -> None:
         """Keep NIS / gate threshold of the realizations ``considered`` (> 1: rejected);
         with the gate off, against the threshold of ``REFERENCE_GATE_PROBABILITY``."""
-        if thr is None or not np.isfinite(thr):
+        if thr is None or not math.isfinite(thr):
             thr = chi2_gate(dof, REFERENCE_GATE_PROBABILITY)          # cached
-        old = self.test_ratios.get(name, (np.full(self.B, np.nan), 0.0))[0]
+        old = self.test_ratios.get(name)
+        old = np.full(self.B, np.nan) if old is None else old[0]
         self.test_ratios[name] = (np.where(considered, nis / thr, old), self.t_s)
 
     def feedback(self) -> None:
-        """Move the estimated INS errors into the solution and sensor estimates; reset."""
+        """Move the estimated INS errors into the solution and sensor estimates; reset.
+        Position, velocity and attitude (and their history, which the latency-compensated
+        measurements read) in a compiled loop over the realizations, see _feed_back_nav."""
         L, x, s = self.layout, self.x, self.ins.state
-        if "dr" in L:
-            dr = x[:, L["dr"]]
-            r_n, r_e = earth.radii_m(s.lat_rad)
-            d_lat = dr[:, 0] / (r_n + s.h_m)
-            d_lon = dr[:, 1] / ((r_e + s.h_m) * np.cos(s.lat_rad))
-            s.lat_rad = s.lat_rad - d_lat
-            s.lon_rad = s.lon_rad - d_lon
-            s.h_m = s.h_m + dr[:, 2]
-            self._hist_p -= np.stack([d_lat, d_lon, -dr[:, 2]], axis=-1)[None]
-        dv = np.zeros((self.B, 3))
-        if "dv" in L:
-            dv = x[:, L["dv"]]
-        elif "dv_h" in L:
-            dv[:, :2] = x[:, L["dv_h"]]
-        s.v_n_mps = s.v_n_mps - dv
-        self._hist_v -= dv[None]                       # keep the latency history consistent
-        if "psi" in L:
-            # C_true = exp([psi x]) C_est
-            psi = x[:, L["psi"]]
-            dq = rotvec_to_quat(psi)
-            s.q_nb = quat_normalize(quat_mul(dq, s.q_nb))
-            if np.abs(psi).max() > HISTORY_ATTITUDE_CORRECTION_RAD:
-                # a large correction (alignment): the attitude history follows; small ones
-                # change the RVS velocity prediction by less than V * 1e-3 for one latency
-                self._hist_q = quat_mul(dq[None], self._hist_q)
+        B = self.B
+        lat, lon, h = np.empty(B), np.empty(B), np.empty(B)
+        v_n, q_nb = np.empty((B, 3)), np.empty((B, 4))
+        dq = np.empty((B, 4))
+        psi_max = _feed_back_nav(x, self._nav_starts, as_batch(s.lat_rad, (B,)),
+                                 as_batch(s.lon_rad, (B,)), as_batch(s.h_m, (B,)),
+                                 as_batch(s.v_n_mps, (B, 3)), as_batch(s.q_nb, (B, 4)),
+                                 self._hist_p, self._hist_v, lat, lon, h, v_n, q_nb, dq)
+        s.lat_rad, s.lon_rad, s.h_m, s.v_n_mps, s.q_nb = lat, lon, h, v_n, q_nb
+        if psi_max > HISTORY_ATTITUDE_CORRECTION_RAD:
+            # a large correction (alignment): the attitude history follows; small ones
+            # change the RVS velocity prediction by less than V * 1e-3 for one latency
+            self._hist_q = quat_mul(dq[None], self._hist_q)
         e = self.est
         if "bg" in L:
             e.gyro_bias_radps = e.gyro_bias_radps + x[:, L["bg"]]
@@ -505,4 +511,129 @@ class NavFilter:
             sig_b = np.broadcast_to(np.asarray(sig, float), (self.B, m))[mask]   # per realization
             P[:, sl, sl] = cross_cov @ G.T + np.eye(m) * sig_b[:, None, :] ** 2
             self.P[mask] = P
-        self._hist_t[:] = -np.inf
+        self._forget_history()
+
+
+@njit(cache=True, error_model="numpy")
+def _bracket(ht, t):
+    """Where time t (s, the filter's IMU timeline) falls in the history's times ht (s,
+    oldest first): (t clipped to [ht[0], ht[-1]] as np.clip does, the index j in ht of
+    the entry at or before it (at most n - 2), the linear weight of entry j + 1)."""
+    n = ht.shape[0]
+    if t < ht[0]:
+        t = ht[0]
+    elif t > ht[n - 1]:
+        t = ht[n - 1]
+    j = min(max(np.searchsorted(ht, t) - 1, 0), n - 2)
+    return t, j, (t - ht[j]) / (ht[j + 1] - ht[j])
+
+
+@njit(cache=True, error_model="numpy")
+def _blend(buf, ring, b, j, w, out):
+    """out = buf[ring[j], b] (1 - w) + buf[ring[j + 1], b] w: a history buffer (n, B, m)
+    of realization b blended between its entries j and j + 1 in time order (``ring``: the
+    ring indices in time order); in the buffer's frame and units."""
+    i0, i1 = ring[j], ring[j + 1]
+    for c in range(buf.shape[2]):
+        out[c] = buf[i0, b, c] * (1.0 - w) + buf[i1, b, c] * w
+
+
+@njit(cache=True, error_model="numpy")
+def _interpolate(ht, ring, t, buf, out):
+    """out[b] = the history buffer buf (n, B, m) linearly interpolated at time t[b] (s,
+    clipped to the history), in the buffer's frame and units (position_at: lat_rad,
+    lon_rad, h_m)."""
+    for b in range(t.shape[0]):
+        _, j, w = _bracket(ht, t[b])
+        _blend(buf, ring, b, j, w, out[b])
+
+
+@njit(cache=True, error_model="numpy")
+def _history_at(ht, ring, t, baseline, hist_v, hist_f, hist_q, with_q, v, a, f, q):
+    """NavFilter.history_at per realization b at time t[b] (s, clipped to the history):
+    the INS velocity v (NED m/s), specific force f (NED m/s^2) and, with ``with_q``, the
+    attitude q (q_nb, normalized), linearly interpolated; the kinematic acceleration a
+    (NED m/s^2) = the velocity change between the ends of the ``baseline`` (s) centred on
+    that time (each end clipped again) over their interval."""
+    lo, hi = np.empty(3), np.empty(3)
+    for b in range(t.shape[0]):
+        tb, j, w = _bracket(ht, t[b])
+        _blend(hist_v, ring, b, j, w, v[b])
+        _blend(hist_f, ring, b, j, w, f[b])
+        if with_q:
+            _blend(hist_q, ring, b, j, w, q[b])
+        t_lo, j, w = _bracket(ht, tb - 0.5 * baseline)
+        _blend(hist_v, ring, b, j, w, lo)
+        t_hi, j, w = _bracket(ht, tb + 0.5 * baseline)
+        _blend(hist_v, ring, b, j, w, hi)
+        for c in range(3):
+            a[b, c] = (hi[c] - lo[c]) / (t_hi - t_lo)
+    if with_q:
+        quat_normalize_rows(q, q)
+
+
+@njit(cache=True, error_model="numpy")
+def _record(i, t_s, dt_s, lat, lon, h, v_n, q_nb, dv_sf_n, dth, dv, hist_t, hist_v, hist_f,
+            hist_p, hist_q, acc_dth, acc_dv):
+    """History entry i (ring index) of the IMU interval just integrated, for every
+    realization: time t_s (s), NED velocity v_n (m/s), NED specific force (the interval's
+    specific-force increment dv_sf_n (m/s) / dt_s), position (lat, lon rad, h m) and
+    attitude q_nb; and its body-frame increments dth (rad), dv (m/s) added to acc_dth,
+    acc_dv, accumulated for the next covariance propagation."""
+    hist_t[i] = t_s
+    for b in range(lat.shape[0]):
+        for c in range(3):
+            hist_v[i, b, c] = v_n[b, c]
+            hist_f[i, b, c] = dv_sf_n[b, c] / dt_s
+            acc_dth[b, c] += dth[b, c]
+            acc_dv[b, c] += dv[b, c]
+        hist_p[i, b, 0], hist_p[i, b, 1], hist_p[i, b, 2] = lat[b], lon[b], h[b]
+        for c in range(4):
+            hist_q[i, b, c] = q_nb[b, c]
+
+
+@njit(cache=True, error_model="numpy")
+def _feed_back_nav(x, starts, lat, lon, h, v_n, q_nb, hist_p, hist_v,
+                   lat_out, lon_out, h_out, v_out, q_out, dq):
+    """The error states dr (NED m), dv (NED m/s; or dv_h, its horizontal part) and psi (NED
+    rad) of x (B, n) (``starts``: their first indices, -1 absent) moved into the solution
+    (lat, lon rad, h m; v_n NED m/s; q_nb): lat -= dr_N / (R_N + h), lon -= dr_E /
+    ((R_E + h) cos lat), h += dr_D (radii at the estimate), v_n -= dv, C_true =
+    exp([psi x]) C_est (``dq`` (B, 4) receives the rotation's quaternion), written to the
+    ``*_out`` arrays; the position and velocity histories (n, B, 3) shifted by the same
+    amounts in place. Returns the largest |psi| component (rad; 0 without psi)."""
+    i_dr, i_dv, i_dvh, i_psi = starts[0], starts[1], starts[2], starts[3]
+    B = x.shape[0]
+    psi_max = 0.0
+    psi = np.empty((B, 3))
+    for b in range(B):
+        lat_out[b], lon_out[b], h_out[b] = lat[b], lon[b], h[b]
+        if i_dr >= 0:
+            r_n, r_e = earth.radii_scalar_m(lat[b])
+            d_lat = x[b, i_dr] / (r_n + h[b])
+            d_lon = x[b, i_dr + 1] / ((r_e + h[b]) * np.cos(lat[b]))
+            d_h = -x[b, i_dr + 2]
+            lat_out[b], lon_out[b], h_out[b] = lat[b] - d_lat, lon[b] - d_lon, h[b] - d_h
+            for k in range(hist_p.shape[0]):
+                hist_p[k, b, 0] -= d_lat
+                hist_p[k, b, 1] -= d_lon
+                hist_p[k, b, 2] -= d_h
+        for c in range(3):
+            dv = 0.0
+            if i_dv >= 0:
+                dv = x[b, i_dv + c]
+            elif i_dvh >= 0 and c < 2:
+                dv = x[b, i_dvh + c]
+            v_out[b, c] = v_n[b, c] - dv
+            for k in range(hist_v.shape[0]):
+                hist_v[k, b, c] -= dv
+        for c in range(3):
+            psi[b, c] = x[b, i_psi + c] if i_psi >= 0 else 0.0
+            psi_max = max(psi_max, abs(psi[b, c]))
+    if i_psi >= 0:
+        rotvec_to_quat_rows(psi, dq)
+        quat_mul_rows(dq, q_nb, q_out)
+        quat_normalize_rows(q_out, q_out)
+    else:
+        q_out[:] = q_nb
+    return psi_max

@@ -2,7 +2,7 @@
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from kns_service.nav.kalman import chi2_gate, discretize, guard_covariance, predict, update
+from kns_service.nav.kalman import chi2_gate, guard_covariance, predict, transition, update
 
 
 def _random_spd(rng, n):
@@ -49,12 +49,11 @@ def test_gate_rejects_and_mask_skips(rng):
     assert nis[1] > gate > nis[0]
 
 
-def test_discretize_against_matrix_exponential(rng):
+def test_transition_against_matrix_exponential(rng):
     from scipy.linalg import expm
     F = 0.05 * rng.normal(size=(1, 5, 5))
-    Phi, Qd = discretize(F, np.full(5, 2.0), 0.1)
+    Phi = transition(F, 0.1)
     assert np.allclose(Phi[0], expm(F[0] * 0.1), atol=1e-6)
-    assert np.allclose(Qd, np.eye(5) * 0.2)
 
 
 def test_guard_lifts_indefinite_covariance():
@@ -96,3 +95,14 @@ def test_frozen_states_get_no_correction_and_joseph_holds(rng):
     joseph = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
     assert np.allclose(P2, joseph, atol=1e-10)
     assert np.allclose(P2[:, [1, 2]][:, :, [1, 2]], P[:, [1, 2]][:, :, [1, 2]])
+
+
+def test_small_inverse_matches_lapack(rng):
+    """The cofactor inverse of 1x1 to 3x3 innovation covariances against LAPACK; a
+    singular one gives non-finite elements, not an exception."""
+    from kns_service.nav.kalman import inverse
+    for m in (1, 2, 3, 4):
+        S = np.stack([_random_spd(rng, m) for _ in range(6)])
+        assert np.allclose(inverse(S), np.linalg.inv(S), rtol=1e-12, atol=0)
+        assert np.allclose(inverse(S[:1]) @ S[:1], np.eye(m), atol=1e-13)
+    assert not np.isfinite(inverse(np.zeros((1, 2, 2)))).all()
