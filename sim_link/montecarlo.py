@@ -39,7 +39,8 @@ class BatchResult:
              tau_rvs_s, gamma_est_rad, gamma_sigma_rad, mode (MODE_CODES)
     nees     block -> (R, B)
     per_run  pos_at_gnss_on_m, gamma_true_rad, gate_rejected, gnss_resets, spoof_detected_s
-             (first detection, NaN: none), spoof_onset_s, spoof_detections, and
+             (first detection, NaN: none), spoof_onset_s, spoof_detections, spoof_g_max
+             (the largest pull statistic), and
              <measurement>_rejected
     """
 
@@ -231,7 +232,7 @@ def run_batch(scn: Scenario, fcfg: FilterConfig, batch: int, seed, progress=None
     per_run = {"pos_at_gnss_on_m": pos_on, "gate_rejected": filt.counters["gate_rejected"],
                "gnss_resets": control.resets,
                "spoof_detected_s": monitor.detected_s, "spoof_onset_s": monitor.onset_s,
-               "spoof_detections": monitor.detections,
+               "spoof_detections": monitor.detections, "spoof_g_max": monitor.g_max,
                "gamma_true_rad": (rvs_model.gamma_a_rad if rvs_model is not None
                                   else np.full((batch, 3), np.nan))}
     per_run.update({k: v for k, v in filt.counters.items() if k.endswith("_rejected")})

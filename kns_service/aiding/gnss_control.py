@@ -79,7 +79,8 @@ class GnssControl:
         acquire = valid & ~self.acquired
         refused = valid & self.acquired & mon.suspected
         if refused.any():
-            back = mon.gnss_agreement(ep.t_s, self._agrees(filt, ep, refused), refused)
+            agree, dv_n, S_n = self._agrees(filt, ep, refused)
+            back = mon.gnss_agreement(ep.t_s, agree, refused, dv_n, S_n)
             refused &= ~back
             self.consecutive_rejections[back] = 0
             self.consecutive_pos_rejections[back] = 0
@@ -137,9 +138,10 @@ class GnssControl:
                                                self.consecutive_rejections)
         self.fused_since_reset += mask & ~rejected
 
-    def _agrees(self, filt, ep, mask) -> np.ndarray:
-        """(B,) whether the fix is inside the position and velocity gates, tested without
-        an update (a refused receiver)."""
+    def _agrees(self, filt, ep, mask):
+        """A refused receiver's fix tested without an update: (B,) whether it is inside the
+        position and velocity gates, and its horizontal velocity innovation (B, 2) m/s
+        (north, east; fix minus INS) with that innovation's covariance (B, 2, 2)."""
         cfg, L = self.cfg, filt.layout
         ok = np.ones(filt.B, bool)
         gate_p = (cfg.gate_probability if cfg.gate_probability < 1.0
@@ -151,8 +153,10 @@ class GnssControl:
             ok &= filt.apply_update("gnss_pos", z, H, R, mask=none).nis <= chi2_gate(3, gate_p)
         z, H, R = velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
                                        cfg.gnss_use_vertical_velocity)
-        ok &= filt.apply_update("gnss_vel", z, H, R, mask=none).nis <= chi2_gate(z.shape[1], gate_p)
-        return ok & mask
+        st = filt.apply_update("gnss_vel", z, H, R, mask=none)
+        ok &= st.nis <= chi2_gate(z.shape[1], gate_p)
+        S = H @ filt.P @ np.swapaxes(H, -1, -2) + R
+        return ok & mask, -st.innovation[:, :2], S[:, :2, :2]
 
     def _acquire(self, filt, ep, mask) -> None:
         cfg, L = self.cfg, filt.layout

@@ -15,12 +15,15 @@ Two tests, each naming its evidence and its estimated onset:
   out). Their exponentially weighted mean ``m`` (time constant ``window_s``) is tested
   against its own covariance ``V`` (``m <- l m + (1 - l) z``, ``V <- l^2 V + (1 - l)^2 S``):
   ``g = m^T V^-1 m`` is chi-square with 2 degrees of freedom for white innovations, and
-  the alarm is ``g`` above its ``false_alarm_probability`` quantile. Onset: the last time
+  the alarm is ``g`` above its ``false_alarm_probability`` quantile (2e-6: 26.2, above the
+  largest g of 230 nominal paper-rvs runs, 21.0). Onset: the last time
   ``g`` was below 2 (its mean) before the alarm, less a window. Armed only after GNSS has
   been fused ``arm_after_s`` since its last acquisition (the aid's calibration settles).
 
 A suspected receiver is refused (not fused, not reset onto) until its fixes agree with the
-INS (inside the gates) for ``readmit_s`` without a break.
+INS for ``readmit_s`` without a break: each inside the gates, and the weighted mean of their
+horizontal velocity innovations (the same test as the pull's) below its 99 % quantile -- a
+slow drag-off passes every gate but keeps a mean.
 """
 from __future__ import annotations
 
@@ -32,7 +35,12 @@ from scipy.special import chdtri
 from ..configschema import param
 
 EVIDENCE_NAMES = {"doppler": "Doppler velocity", "drag": "rotor-drag velocity"}
+# aids precise enough to testify against GNSS: the Doppler (about 0.3 m/s per sample); the
+# rotor-drag model (about 5 m/s per 0.2 s window in velocity terms, its wind state absorbing
+# any slow offset) is consistent with almost anything and only spares the INS a reset
+WITNESS_AIDS = ("Doppler velocity",)
 MEAN_G = 2.0                       # mean of chi-square(2): "no pull" level for the onset
+READMIT_G = float(chdtri(2, 0.01))   # 9.2: the refused fixes' velocity mean is no pull
 INDEPENDENT_AID_MAX_AGE_S = 2.0    # an aid counts while its latest update is this recent
 
 
@@ -46,7 +54,9 @@ class SpoofConfig:
                                    "independent aid confirms the INS -> spoofing suspected")
     window_s: float = param(20.0, min=1.0, max=600.0, unit="s",
                             doc="time constant of the pull test's weighted mean")
-    false_alarm_probability: float = param(1e-7, min=1e-15, max=0.1,
+    # the nominal Monte Carlo (paper-rvs, 230 runs, 300 s of GNSS and Doppler each): the
+    # largest g 21.0, its 99th percentile 18.9; 2e-6 puts the alarm at 26.2
+    false_alarm_probability: float = param(2e-6, min=1e-15, max=0.1,
                                            doc="per test of the pull (chi-square 2 dof "
                                                "tail); set from the nominal Monte Carlo")
     arm_after_s: float = param(60.0, min=0.0, max=3600.0, unit="s",
@@ -116,7 +126,9 @@ class SpoofMonitor:
         self.armed_from_s = np.full(batch, np.inf)     # the pull test's start
         self._agree_since = np.full(batch, np.nan)
         self._pulls: dict[str, _Pull] = {}
+        self._refused = _Pull(batch)                   # the refused fixes' velocity mean
         self._threshold = cfg.threshold
+        self.g_max = np.zeros(batch)                   # largest pull statistic seen (tuning)
 
     # --- what the controls report -------------------------------------------------------
     def gnss_acquired(self, t_s: float, mask) -> None:
@@ -140,16 +152,9 @@ class SpoofMonitor:
         p.reset(~np.asarray(gnss_fused, bool))
         if not use.any():
             return
-        dt = np.where(np.isfinite(p.t_s), t_s - p.t_s, 0.0)
-        lam = np.exp(-np.maximum(dt, 0.0) / self.cfg.window_s)
-        first = ~np.isfinite(p.t_s)
-        lam = np.where(first, 1.0 - 1.0 / max(self.cfg.window_s * 10.0, 2.0), lam)
-        u = use[:, None]
-        p.m = np.where(u, lam[:, None] * p.m + (1.0 - lam)[:, None] * dv_l_mps, p.m)
-        p.V = np.where(u[..., None], (lam**2)[:, None, None] * p.V
-                       + ((1.0 - lam) ** 2)[:, None, None] * S_l, p.V)
-        p.t_s = np.where(use, t_s, p.t_s)
+        self._ewma(p, t_s, dv_l_mps, S_l, use)
         g = p.g()
+        self.g_max = np.where(use, np.maximum(self.g_max, g), self.g_max)
         p.quiet_s = np.where(use & ((g <= MEAN_G) | ~np.isfinite(p.quiet_s)), t_s, p.quiet_s)
         alarm = use & (g > self._threshold) & ~self.suspected
         if alarm.any():
@@ -163,11 +168,11 @@ class SpoofMonitor:
     def refused_fixes(self, t_s: float, first_refused_s, mask, aid: list) -> None:
         """GNSS epochs refused by the gate ``suspect_after`` times in a row, the first at
         ``first_refused_s`` (B,), while ``aid`` (per realization, a name or None) confirms
-        the INS: spoofing suspected where ``mask``."""
+        the INS: spoofing suspected where ``mask`` and the aid is one of WITNESS_AIDS."""
         if not self.cfg.enabled:
             return
         for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
-            if aid[b]:
+            if aid[b] in WITNESS_AIDS:
                 self._declare(b, t_s, first_refused_s[b], (
                     f"fixes in a row outside the innovation gate, "
                     f"the {aid[b]} confirms the INS"))
@@ -181,11 +186,15 @@ class SpoofMonitor:
         for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
             self._declare(b, t_s, t_s, evidence)
 
-    def gnss_agreement(self, t_s: float, agree, mask) -> np.ndarray:
-        """A fix of a suspected receiver, ``agree`` (B,) with the INS (inside the gates), for
-        the realizations ``mask``; returns those re-admitted now (agreeing ``readmit_s``)."""
+    def gnss_agreement(self, t_s: float, agree, mask, dv_n_mps, S_n) -> np.ndarray:
+        """A fix of a suspected receiver for the realizations ``mask``: ``agree`` (B,) inside
+        the gates, its horizontal velocity innovation ``dv_n_mps`` (B, 2) m/s with
+        covariance ``S_n`` (B, 2, 2); returns the realizations re-admitted now (agreeing
+        ``readmit_s`` without a break)."""
         mask = np.asarray(mask, bool) & self.suspected
-        agree = np.asarray(agree, bool)
+        p = self._refused
+        self._ewma(p, t_s, dv_n_mps, S_n, mask)
+        agree = np.asarray(agree, bool) & (p.g() <= READMIT_G)
         self._agree_since = np.where(mask & agree & ~np.isfinite(self._agree_since), t_s,
                                      self._agree_since)
         self._agree_since = np.where(mask & ~agree, np.nan, self._agree_since)
@@ -193,7 +202,19 @@ class SpoofMonitor:
         self.suspected &= ~back
         self.readmissions += back
         self._agree_since[back] = np.nan
+        p.reset(back)
         return back
+
+    def _ewma(self, p: _Pull, t_s: float, dv, S, use) -> None:
+        """One step of the weighted mean ``p`` (time constant window_s) where ``use``."""
+        dt = np.where(np.isfinite(p.t_s), t_s - p.t_s, 0.0)
+        lam = np.exp(-np.maximum(dt, 0.0) / self.cfg.window_s)
+        lam = np.where(np.isfinite(p.t_s), lam, 0.0)       # the first sample is the mean
+        u = use[:, None]
+        p.m = np.where(u, lam[:, None] * p.m + (1.0 - lam)[:, None] * dv, p.m)
+        p.V = np.where(u[..., None], (lam**2)[:, None, None] * p.V
+                       + ((1.0 - lam) ** 2)[:, None, None] * S, p.V)
+        p.t_s = np.where(use, t_s, p.t_s)
 
     def _declare(self, b: int, t_s: float, onset_s: float, evidence: str) -> None:
         self.suspected[b] = True
@@ -203,3 +224,4 @@ class SpoofMonitor:
         self.detections[b] += 1
         self.evidence[b] = evidence
         self._agree_since[b] = np.nan
+        self._refused.reset(np.arange(self.B) == b)

@@ -30,7 +30,7 @@ def test_pull_statistic_is_chi_square_2_and_quiet_on_white_innovations():
     g = np.concatenate(g)
     assert 1.8 < g.mean() < 2.2                         # chi-square(2) has mean 2
     assert abs(np.mean(g > 5.99) - 0.05) < 0.01         # and its 95 % quantile 5.99
-    assert not mon.suspected.any()                      # 60 000 s of tests, p = 1e-7
+    assert not mon.suspected.any()                      # 48 000 s of tests at p = 2e-6
 
 
 def test_a_level_frame_pull_is_found_with_its_direction_and_onset():
@@ -62,23 +62,37 @@ def test_no_pull_test_while_gnss_is_not_fused_or_before_it_is_armed():
     assert not mon.suspected.any()
 
 
-def test_refused_fixes_need_an_independent_aid():
-    mon = SpoofMonitor(SpoofConfig(), 3)
-    first = np.array([10.0, 10.0, 10.0])
-    mon.refused_fixes(13.0, first, np.array([True, True, False]),
-                      ["Doppler velocity", None, "Doppler velocity"])
-    assert list(mon.suspected) == [True, False, False]
+def test_refused_fixes_need_a_precise_independent_aid():
+    mon = SpoofMonitor(SpoofConfig(), 4)
+    first = np.array([10.0, 10.0, 10.0, 10.0])
+    mon.refused_fixes(13.0, first, np.array([True, True, False, True]),
+                      ["Doppler velocity", None, "Doppler velocity", "rotor-drag velocity"])
+    # the rotor drag (about 5 m/s per window, its wind absorbing offsets) is no witness
+    assert list(mon.suspected) == [True, False, False, False]
     assert mon.onset_s[0] == 10.0 and "Doppler velocity confirms the INS" in mon.evidence[0]
+
+
+S_GNSS = np.eye(2)[None] * 0.05**2          # a refused fix's velocity innovation covariance
 
 
 def test_gnss_is_readmitted_only_after_agreeing_without_a_break():
     mon = SpoofMonitor(SpoofConfig(readmit_s=30.0), 1)
     mon.refused_fixes(0.0, np.array([0.0]), np.array([True]), ["Doppler velocity"])
-    everyone = np.array([True])
+    everyone, still = np.array([True]), np.zeros((1, 2))
     for t in range(1, 25):
-        assert not mon.gnss_agreement(float(t), np.array([True]), everyone).any()
-    mon.gnss_agreement(25.0, np.array([False]), everyone)          # a break
-    back = [bool(mon.gnss_agreement(float(t), np.array([True]), everyone)[0])
+        assert not mon.gnss_agreement(float(t), np.array([True]), everyone, still, S_GNSS).any()
+    mon.gnss_agreement(25.0, np.array([False]), everyone, still, S_GNSS)    # a break
+    back = [bool(mon.gnss_agreement(float(t), np.array([True]), everyone, still, S_GNSS)[0])
             for t in range(26, 60)]
     assert back.index(True) == 30                                  # 26 + 30 s = 56 s
     assert not mon.suspected[0] and mon.readmissions[0] == 1
+
+
+def test_a_slow_drag_inside_the_gates_is_not_readmitted():
+    mon = SpoofMonitor(SpoofConfig(readmit_s=30.0), 1)
+    mon.refused_fixes(0.0, np.array([0.0]), np.array([True]), ["Doppler velocity"])
+    rng = np.random.default_rng(4)
+    for t in range(1, 300):                  # 0.1 m/s east: 2 sigma a fix, inside any gate
+        dv = np.array([[0.0, 0.1]]) + 0.05 * rng.standard_normal((1, 2))
+        mon.gnss_agreement(float(t), np.array([True]), np.array([True]), dv, S_GNSS)
+    assert mon.suspected[0] and mon.readmissions[0] == 0
