@@ -140,9 +140,8 @@ class SpoofMonitor:
 
     def velocity_aid(self, name: str, t_s: float, dv_l_mps, S_l, used, gnss_fused) -> None:
         """One update of the aid ``name``: its innovation turned into the local level frame
-        (B, 2) (filter minus aid, m/s; level axes along and across north-east) and its
-        covariance S_l (B, 2, 2), for the realizations ``used``, ``gnss_fused`` (B,) of
-        them fusing GNSS now."""
+        (B, 2) (north, east; filter minus aid, m/s) and its covariance S_l (B, 2, 2), for
+        the realizations ``used``; ``gnss_fused`` (B,): those fusing GNSS now."""
         if not self.cfg.enabled:
             return
         p = self._pulls.get(name)
