@@ -31,11 +31,18 @@ class Reason(StrEnum):
     IGNORED = "ignored"  # well-formed message that maps to no sample (not logged)
 
 
+# reasons that are the device's own report of its state, not bad input: a receiver without
+# a fix yet (every boot, every GNSS outage) is counted, and its first rejection logged at
+# info level; the mode logic warns of what the missing fixes mean (gnss->inertial)
+DEVICE_STATE_REASONS = frozenset({Reason.FIX_TOO_LOW})
+
+
 class Counters:
     """Counts per source: accepted samples and each rejection reason.
 
-    The first rejection of each (source, reason) is logged as a warning, later ones at
-    debug level; ``ignored`` only at debug level.
+    The first rejection of each (source, reason) is logged as a warning (at info level for
+    the device-state reasons, ``DEVICE_STATE_REASONS``), later ones at debug level;
+    ``ignored`` only at debug level.
     """
 
     def __init__(self) -> None:
@@ -50,7 +57,9 @@ class Counters:
         counts = self._counts[source]
         first = reason.value not in counts and reason is not Reason.IGNORED
         counts[reason.value] += n
-        log.log(logging.WARNING if first else logging.DEBUG, "%s: rejected %d (%s)", source, n, reason.value)
+        level = (logging.DEBUG if not first else
+                 logging.INFO if reason in DEVICE_STATE_REASONS else logging.WARNING)
+        log.log(level, "%s: rejected %d (%s)", source, n, reason.value)
 
     def get(self, source: str, key: Reason | str) -> int:
         """Count of ``key`` (a Reason or ``"accepted"``) for ``source``."""

@@ -155,6 +155,11 @@ class AutopilotConfig:
     min_rate_fraction: float = param(0.7, min=0.0, max=1.0,
                                      doc="a measured rate below this fraction of the "
                                          "requested one is reported")
+    boot_grace_s: float = param(10.0, min=0.0, max=300.0, unit="s",
+                                doc="rates are not judged over a window that begins before the "
+                                    "autopilot has been up this long (SYSTEM_TIME time_boot_ms): "
+                                    "it streams irregularly while it boots (ArduCopter SITL: "
+                                    "HIGHRES_IMU 64 of 200 Hz in its first 2 s)")
     min_imu_rate_hz: float = param(50.0, min=0.0, max=1000.0, unit="Hz",
                                    doc="an IMU stream slower than this is too slow for "
                                        "navigation (reported as an error)")
@@ -343,7 +348,8 @@ class AutopilotLink:
         self.autopilot_type: int | None = None
         self.connected = False
         self.last_heartbeat_s = -math.inf
-        self._boot_s: float | None = None
+        self._boot_s: float | None = None            # its latest time_boot_ms (s) ...
+        self._boot_heard_s = math.nan                # ... received then (monotonic s)
         self._reboot_s = -math.inf
         self._queue: deque[_Command] = deque()
         self.received: dict[str, int] = {}          # messages from the autopilot, by name
@@ -415,6 +421,7 @@ class AutopilotLink:
     def _system_time(self, msg, t_s: float) -> None:
         boot_s = msg.time_boot_ms * 1e-3
         last, self._boot_s = self._boot_s, boot_s
+        self._boot_heard_s = t_s
         if last is not None and boot_s < last - self.cfg.reboot_time_back_s:
             self._reboot(t_s, f"boot time went back {last:.1f} -> {boot_s:.1f} s")
 
@@ -640,6 +647,8 @@ class AutopilotLink:
         t0, _ = snaps[0]
         if t_s - t0 < window:
             return
+        if self._boot_s is not None and self._boot_s - (self._boot_heard_s - t0) < self.cfg.boot_grace_s:
+            return                         # the window began while the autopilot booted
         span = t_s - t0
         for st in self.streams:
             if st.state not in ("accepted", "no_ack") or not t0 >= st.settled_s:

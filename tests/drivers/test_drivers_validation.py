@@ -98,3 +98,17 @@ def test_first_rejection_per_source_and_reason_is_logged_as_a_warning(caplog):
     warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert warnings == ["fc: rejected 1 (crc)", "gnss: rejected 1 (crc)"]
     assert len(caplog.records) == 4
+
+
+def test_a_receiver_without_a_fix_is_counted_but_not_warned_about(caplog):
+    """Every boot and every GNSS outage has fixes below the minimum fix type (ArduPilot
+    streams GPS_RAW_INT with fix_type 0-1 until its GPS locks): counted, the first logged
+    at info level, not as a warning (issue 17: no WARNING in a nominal flight)."""
+    c = Counters()
+    with caplog.at_level("DEBUG", logger="drivers.counters"):
+        c.reject("fc/GPS_RAW_INT", Reason.FIX_TOO_LOW)
+        c.reject("fc/GPS_RAW_INT", Reason.FIX_TOO_LOW)
+    assert c.get("fc/GPS_RAW_INT", Reason.FIX_TOO_LOW) == 2
+    assert [(r.levelname, r.getMessage()) for r in caplog.records] == [
+        ("INFO", "fc/GPS_RAW_INT: rejected 1 (fix_too_low)"),
+        ("DEBUG", "fc/GPS_RAW_INT: rejected 1 (fix_too_low)")]
