@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # small matrices everywhere: BLAS threads only contend (see kns_service/cli.py)
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: demo test bench clean venv
+.PHONY: demo test bench sitl clean venv
 
 venv: $(STAMP)
 
@@ -23,6 +23,15 @@ demo: $(STAMP)
 # listens on the fixed ports of config/loopback*.toml; tests/packaging builds its venv once)
 test: $(STAMP)
 	$(PY) -m pytest -n 2 --dist loadgroup -q
+
+# ArduCopter SITL (../shared/sitl) beside kns run, in a private network namespace: the box
+# flight of issue 17 with a 60 s GNSS outage, for EKF3 alone, on KNS's ODOMETRY and on its
+# GPS_INPUT; the table as JSON on stdout and in $(SITL_OUT)/result.json (about 20 min).
+# Skipped, saying why, without the binary or unshare --net. SITL_VARIANT=odometry: one.
+SITL_OUT ?= build/sitl
+SITL_VARIANT ?= all
+sitl: $(STAMP)
+	$(PY) -m sim_link.sitl --out $(SITL_OUT) --variant $(SITL_VARIANT)
 
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

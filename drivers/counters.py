@@ -47,16 +47,24 @@ class Counters:
 
     def __init__(self) -> None:
         self._counts: defaultdict[str, defaultdict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self._logged: set[tuple[str, str]] = set()   # (source, reason) logged at its level
 
     def accept(self, source: str) -> None:
         """Count one accepted sample of ``source``."""
         self._counts[source]["accepted"] += 1
 
-    def reject(self, source: str, reason: Reason, n: int = 1) -> None:
-        """Count ``n`` rejections of ``source`` for ``reason``."""
-        counts = self._counts[source]
-        first = reason.value not in counts and reason is not Reason.IGNORED
-        counts[reason.value] += n
+    def reject(self, source: str, reason: Reason, n: int = 1, *, expected: str = "") -> None:
+        """Count ``n`` rejections of ``source`` for ``reason``. ``expected``: why these are
+        normal (e.g. bytes before the first frame of a stream joined mid-frame): logged at
+        info level, and the first unexplained one is still a warning."""
+        self._counts[source][reason.value] += n
+        key = (source, reason.value)
+        if expected:
+            log.log(logging.DEBUG if key in self._logged else logging.INFO,
+                    "%s: rejected %d (%s): %s", source, n, reason.value, expected)
+            return
+        first = key not in self._logged and reason is not Reason.IGNORED
+        self._logged.add(key)
         level = (logging.DEBUG if not first else
                  logging.INFO if reason in DEVICE_STATE_REASONS else logging.WARNING)
         log.log(level, "%s: rejected %d (%s)", source, n, reason.value)

@@ -237,6 +237,9 @@ class SourceTiming:
     latency_s: dict[str, float]
 
 
+TIMESYNC_WARN_RUN = 3    # inconsistent TIMESYNC replies in a row before a warning
+
+
 class TimeAligner:
     """Maps samples onto the fusion timeline and releases them in valid-time order.
 
@@ -266,6 +269,7 @@ class TimeAligner:
                          "timeline_restarts": 0, "timesync_used": 0,
                          "timesync_inconsistent": 0}
         self._warned: set[str] = set()
+        self._timesync_bad: dict[str, int] = {}     # link -> inconsistent replies in a row
 
     # --- clocks --------------------------------------------------------------------------
     def domain(self, name: str) -> ClockModel:
@@ -445,11 +449,21 @@ class TimeAligner:
         if abs(residual) <= self.cfg.timesync_tolerance_s:
             dom.observe_pair(t_peer, t_mono)
             self.counters["timesync_used"] += 1
-        else:
-            self.counters["timesync_inconsistent"] += 1
+            self._timesync_bad[link] = 0
+            return
+        self.counters["timesync_inconsistent"] += 1
+        run = self._timesync_bad[link] = self._timesync_bad.get(link, 0) + 1
+        # one reply off is a descheduled peer or a clock model still settling (ArduCopter
+        # SITL: one of ~50 at its boot, 0.05-0.25 s): counted, said at info level; only a
+        # clock that keeps differing is a fault worth a warning
+        if run == 1 and f"timesync1:{link}" not in self._warned:
+            self._warned.add(f"timesync1:{link}")
+            log.info("%s: a TIMESYNC reply differs from the clock of its messages by %.3f s: "
+                     "not used", link, residual)
+        if run >= TIMESYNC_WARN_RUN:
             self._warn_once(f"timesync:{link}", "%s: TIMESYNC clock differs from the clock of "
-                            "its messages by %.3f s: not used for their alignment", link,
-                            residual)
+                            "its messages by %.3f s (%d replies in a row): not used for their "
+                            "alignment", link, residual, run)
 
 
 class OutputPredictor:

@@ -648,6 +648,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", default="all",
                    choices=["odometry", "gps_input", "ekf3-alone", "all"])
     p.add_argument("--short", action="store_true", help="a < 3 min nominal flight")
+    p.add_argument("--require", action="store_true",
+                   help="no SITL binary or no unshare --net: an error (exit 3), not a skip")
     p.add_argument("--analyse", action="store_true",
                    help="recompute result.json from the series.json files in --out")
     args = p.parse_args(argv)
@@ -657,8 +659,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     problem = netns_problem()
     if problem:
-        print(f"sim_link.sitl: {problem}", file=sys.stderr)
-        return 3
+        print(f"sim_link.sitl: skipped: {problem}", file=sys.stderr)
+        return 3 if args.require else 0
     reexec_in_netns(argv)
     variants = ["ekf3-alone", "odometry", "gps_input"] if args.variant == "all" else [args.variant]
     plan = Plan.short() if args.short else Plan()

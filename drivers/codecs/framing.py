@@ -8,6 +8,7 @@ from typing import Generic, TypeVar
 from drivers.counters import Counters, Reason
 
 FrameT = TypeVar("FrameT")
+MAX_JOIN_BYTES = 280  # the longest frame (MAVLink 2, signed): what a mid-frame join can cost
 
 
 class Deframer(Generic[FrameT]):
@@ -37,6 +38,8 @@ class Deframer(Generic[FrameT]):
         self._datagrams = datagrams
         self._buf = bytearray()
         self._covered = 0  # bytes at the buffer head belonging to the last accepted frame
+        self._synced = False  # a frame accepted yet: garbage before it is a mid-frame join
+        self._unsynced_garbage = 0
 
     @property
     def pending_bytes(self) -> int:
@@ -114,5 +117,13 @@ class Deframer(Generic[FrameT]):
             buf.clear()
             self._covered = 0
         if garbage:
-            self._counters.reject(self._source, Reason.GARBAGE_BYTES, garbage)
+            # a stream joined mid-frame (ArduPilot SITL's first datagram: the tail of a frame
+            # queued before the socket opened) starts with up to one frame of bytes of no
+            # frame: normal; more before the first frame is not (the wrong protocol, say)
+            self._unsynced_garbage += 0 if self._synced else garbage
+            joined = not self._synced and self._unsynced_garbage <= MAX_JOIN_BYTES
+            self._counters.reject(self._source, Reason.GARBAGE_BYTES, garbage,
+                                  expected="before the first frame (joined mid-stream)"
+                                  if joined else "")
+        self._synced = self._synced or bool(frames)
         return frames

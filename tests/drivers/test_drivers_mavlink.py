@@ -313,3 +313,30 @@ def test_datagram_codec_keeps_a_bad_frame_inside_its_datagram():
     assert [type(x) for x in out] == [TimeSync]
     assert codec.counters.get("fc", "bad_signature") == 1
     assert codec.counters.get("fc", "truncated") == 1
+
+
+def test_a_stream_joined_mid_frame_is_no_warning_later_garbage_is(caplog):
+    # GIVEN a UDP stream whose first datagram begins with the tail of a frame queued before
+    # the socket opened (ArduCopter SITL's --serial1 udpclient, issue 17)
+    tx = Sender()
+    codec = MavlinkCodec("fc", config=MavlinkConfig(datagrams=True))
+    tail = highres(tx)[-6:]
+    with caplog.at_level("INFO", logger="drivers.counters"):
+        out = codec.feed(tail + highres(tx, 1_005_000), 5.0)
+        # THEN its bytes are counted, said at info level, and the frame after them decoded
+        assert len(out) == 1 and codec.counters.get("fc", Reason.GARBAGE_BYTES) == 6
+        assert [r.levelname for r in caplog.records] == ["INFO"]
+        # WHEN bytes of no frame come once the stream is in step: a warning, as before
+        codec.feed(b"\x01\x02\x03" + highres(tx, 1_010_000), 5.01)
+    assert [r.levelname for r in caplog.records] == ["INFO", "WARNING"]
+    assert codec.counters.get("fc", Reason.GARBAGE_BYTES) == 9
+
+
+def test_many_bytes_of_no_frame_before_the_first_are_a_warning(caplog):
+    # GIVEN the wrong protocol on the port: more than a frame's worth of bytes, no frame
+    codec = MavlinkCodec("fc", config=MavlinkConfig(datagrams=True))
+    with caplog.at_level("INFO", logger="drivers.counters"):
+        for k in range(3):
+            codec.feed(b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n" * 2,
+                       5.0 + k)
+    assert "WARNING" in [r.levelname for r in caplog.records]

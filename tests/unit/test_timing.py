@@ -248,3 +248,29 @@ def test_aiding_waits_for_the_next_output_instant_but_not_forever():
     out = al.release(hold_aiding=True)                 # overdue by > aiding_defer_s: goes
     assert any(isinstance(s, GnssFix) for _, s in out)
     assert al.counters["late_fused"] == 0
+
+
+def _timesync_reply(t_peer_s, t_request_s, rtt_s=0.002):
+    return TimeSync(t_device_s=0.0, t_rx_s=t_request_s + rtt_s, source="fc/TIMESYNC",
+                    tc1_ns=round(t_peer_s * 1e9), ts1_ns=round(t_request_s * 1e9))
+
+
+def test_one_timesync_reply_off_is_no_warning_a_clock_that_keeps_differing_is(caplog):
+    # GIVEN the FC's IMU clock (device 1000 s at monotonic 20 s) known from its messages
+    al = _aligner(timesync_max_rtt_s=0.01, timesync_tolerance_s=0.02)
+    for k in range(300):
+        al.add("fc", _imu(1000.0 + k * 0.01, 20.0 + k * 0.01 + 0.001, source="fc/HIGHRES_IMU"))
+    with caplog.at_level("INFO", logger="kns_service.timing"):
+        # WHEN one reply is 0.25 s off (ArduCopter SITL at its boot), then consistent ones
+        al.timesync_reply("fc", _timesync_reply(1003.25, 23.0))
+        for k in range(3):
+            al.timesync_reply("fc", _timesync_reply(1004.0 + k, 24.0 + k))
+        # THEN it is counted and said once at info level, no warning
+        assert al.counters["timesync_inconsistent"] == 1 and al.counters["timesync_used"] == 3
+        assert [r.levelname for r in caplog.records] == ["INFO"]
+        # WHEN the replies keep differing: a warning at the third in a row, once
+        for k in range(5):
+            al.timesync_reply("fc", _timesync_reply(1007.3 + k, 27.0 + k))
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "3 replies in a row" in warnings[0]
+    assert al.counters["timesync_inconsistent"] == 6
