@@ -14,6 +14,7 @@ from drivers.samples import AttitudeReference, DopplerVelocity, GnssFix, ImuSamp
 from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
+from .aiding.heading import HeadingControl
 from .aiding.rvs_control import RvsControl
 from .aiding.terrain import FlatTerrain, GridTerrain
 from .configschema import param
@@ -191,10 +192,12 @@ class FusionCore:
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
+                         "heading": 0, "heading_fused": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
+        self.heading: HeadingControl | None = None
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -226,10 +229,20 @@ class FusionCore:
             elif isinstance(sample, AttitudeReference):
                 if sample.valid:
                     self._reference = (t_valid_s, sample)
+                    self._push_heading(sample, t_valid_s)
             if self.filter is not None:
                 self._note_consistency()
         if self.t_s is not None:
             self.modes.tick(self.t_s)
+
+    def _push_heading(self, r: AttitudeReference, t_s: float) -> None:
+        """The autopilot's yaw as a heading measurement (aiding.heading), once the INS
+        heading is initialised."""
+        if self.heading is None or self.filter is None or self.gnss.heading_pending[0]:
+            return
+        self.counters["heading"] += 1
+        if self.heading.push(self.filter, t_s, r.roll_rad, r.pitch_rad, r.yaw_rad):
+            self.counters["heading_fused"] += 1
 
     def _increments(self, s: ImuSample):
         """(dtheta_b rad, dv_b m/s, dt s) over the sample's own interval, or None (the first
@@ -406,6 +419,8 @@ class FusionCore:
             self.filter.couple_tilt_to_accel_bias()
         self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown)
         self.rvs = RvsControl(fcfg, 1, self.terrain)
+        if fcfg.heading.enabled and "psi" in self.filter.layout:
+            self.heading = HeadingControl(fcfg.heading)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
             self.modes.inertial_aid = "rotor-drag aided while airborne"

@@ -505,7 +505,12 @@ def fly(variant: str, out: Path, plan: Plan) -> dict:
         params["WPNAV_SPEED"] = plan.speed_mps * 100
     extra = (["--serial2", f"udpclient:127.0.0.1:{KNS_UBX_PORT}"] if variant == "gps_input" else [])
     series = Series()
-    daemon = Daemon(out, shipped_dir() / VARIANT_CONFIG[variant])
+    # the shipped config as flown, plus a recording of every input for sim_link.sitl_replay
+    config = out / "kns.toml"
+    config.write_text((shipped_dir() / VARIANT_CONFIG[variant]).read_text()
+                      + f'\n[recorder]\nenabled = true\npath = "{out / "rec"}"\n'
+                      + 'outputs = false\n')
+    daemon = Daemon(out, config)
     sitl = Sitl(out, params, extra)
     gcs = Gcs(series, out / "gcs.tlog")
     error = None

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..aiding.drag import DragConfig
+from ..aiding.heading import HeadingConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
 from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
@@ -80,6 +81,7 @@ class FilterConfig:
     doppler: DopplerConfig = param(default_factory=DopplerConfig)
     radar_altitude: RadarAltitudeConfig = param(default_factory=RadarAltitudeConfig)
     drag: DragConfig = param(default_factory=DragConfig)
+    heading: HeadingConfig = param(default_factory=HeadingConfig)
     model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
     initial: InitialSigma = param(default_factory=InitialSigma)
 
