@@ -120,7 +120,9 @@ class StuckDetector:
     """Frozen sensor outputs: a measurement repeated bit for bit more than ``max_repeats``
     times in a row. Real GNSS velocities and Doppler velocities carry noise well above
     their resolution, so an exact repetition means a stuck device or a stale buffer
-    re-sent (a GNSS velocity of exactly zero is a receiver's static hold and passes).
+    re-sent (a GNSS velocity of exactly zero is a receiver's static hold and passes); a
+    speed and course without a vertical velocity (GPS_RAW_INT) are coarse enough to repeat
+    in steady flight, so there the whole fix, its position too, must repeat.
     Checked per source on valid samples: GNSS velocity (NED, m/s), Doppler
     velocity (antenna axes, m/s) and radar height (m, with a longer run: the height
     repeats at its centimetre resolution in level flight)."""
@@ -134,7 +136,13 @@ class StuckDetector:
         if not s.valid:
             return None, 0
         if isinstance(s, GnssFix):             # zero: a receiver's static hold, not stuck
-            return (s.v_ned_mps if s.v_ned_mps and any(s.v_ned_mps) else None), self.max_repeats
+            v = s.v_ned_mps if s.v_ned_mps and any(x for x in s.v_ned_mps if x) else None
+            if v is not None and v[2] is None:
+                # speed and course only (GPS_RAW_INT: cm/s, 0.01 deg): in steady flight
+                # they repeat at their resolution (ArduCopter SITL at 8 m/s: 2 s of the same
+                # values); frozen is the whole fix repeated, its position too
+                return (v, s.lat_rad, s.lon_rad, s.h_m), self.max_repeats
+            return v, self.max_repeats
         if isinstance(s, DopplerVelocity):
             return (s.vx_a_mps, s.vz_a_mps), self.max_repeats
         if isinstance(s, RadarAltitude):

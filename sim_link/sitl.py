@@ -594,13 +594,17 @@ def _fly_plan(gcs: Gcs, plan: Plan, variant: str) -> None:
     gcs.event("box_start")
     t_outage_end = None
     home_ll = s.truth[-1][1:3] if s.truth else None
+    left_guided = False
     for i, (cx, cy) in enumerate(corners):
         leg_deadline = time.monotonic() + plan.side_m / plan.speed_mps * 2.5 + 20.0
         while True:
             if gcs.mode != GUIDED:
+                # a failsafe (EKF3 alone: "EKF Failsafe: changed to LAND Mode"): the box is
+                # abandoned, the errors still recorded to the end of the outage and landed
                 gcs.event("failsafe_mode_change")
-                raise FlightError(f"left GUIDED for {COPTER_MODES.get(gcs.mode, gcs.mode)} "
-                                  f"on leg {i + 1}")
+                s.events["left_guided_for"] = COPTER_MODES.get(gcs.mode, gcs.mode)
+                left_guided = True
+                break
             gcs.goto_local(cx, cy, z)
             if t_outage_end is not None and time.monotonic() >= t_outage_end:
                 gcs.param(outage_param, 1)
@@ -612,6 +616,8 @@ def _fly_plan(gcs: Gcs, plan: Plan, variant: str) -> None:
             if time.monotonic() > leg_deadline:
                 raise FlightError(f"corner {i + 1} not reached")
             time.sleep(0.2)
+        if left_guided:
+            break
         ne = gcs.true_ne(home_ll) if home_ll else (math.nan, math.nan)
         s.corners.append((time.monotonic(), i + 1, cx - x0, cy - y0, lx - x0, ly - y0, *ne))
         if i == 0 and plan.outage_s > 0:
@@ -619,14 +625,16 @@ def _fly_plan(gcs: Gcs, plan: Plan, variant: str) -> None:
             t_outage_end = gcs.event("outage_start") + plan.outage_s
     # an outage longer than the box: wait for its end before landing
     while t_outage_end is not None and time.monotonic() < t_outage_end:
-        gcs.goto_local(*corners[-1], z)
+        if not left_guided:
+            gcs.goto_local(*corners[-1], z)
         time.sleep(0.2)
     if t_outage_end is not None:
         gcs.param(outage_param, 1)
         gcs.event("outage_end")
-    gcs.event("box_done")
-    time.sleep(3.0)
-    gcs.set_mode(LAND)
+    if not left_guided:
+        gcs.event("box_done")
+        time.sleep(3.0)
+        gcs.set_mode(LAND)
     gcs.event("land_start")
     gcs.wait(lambda: gcs.landed_state == 1, 120.0, "never landed")
     gcs.event("landed")

@@ -57,6 +57,13 @@ def test_stuck_detector():
     assert [det.stuck(fix) for _ in range(6)] == [False] * 4 + [True] * 2
     still = GnssFix(t_device_s=0, t_rx_s=0, source="g", lat_rad=1, lon_rad=1, h_m=1, v_ned_mps=(0.0, 0.0, 0.0))
     assert not any(det.stuck(still) for _ in range(10))             # a receiver's static hold
+    # speed and course only (GPS_RAW_INT, cm/s): repeated at their resolution in steady
+    # flight while the position moves (ArduCopter SITL at 8 m/s, issue 17): not stuck ...
+    cruise = [GnssFix(t_device_s=0, t_rx_s=0, source="r", lat_rad=1 + k * 1e-7, lon_rad=1,
+                      h_m=1, v_ned_mps=(8.0, 0.0, None)) for k in range(10)]
+    assert not any(det.stuck(f) for f in cruise)
+    # ... the whole fix repeated is
+    assert [det.stuck(cruise[-1]) for _ in range(5)] == [False] * 3 + [True] * 2
     # one message giving two kinds (OPTICAL_FLOW: velocity and height) is tracked per kind
     vel = DopplerVelocity(t_device_s=0, t_rx_s=0, source="o", vx_a_mps=45.0, vz_a_mps=0.2)
     alt = RadarAltitude(t_device_s=0, t_rx_s=0, source="o", height_m=500.0)
