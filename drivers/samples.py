@@ -107,6 +107,15 @@ class AttitudeReference(SampleBase):
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class BaroPressure(SampleBase):
+    """A barometer's static pressure (MAVLink SCALED_PRESSURE / SCALED_PRESSURE2:
+    ``press_abs`` hPa, ``temperature`` cdegC) at ``t_device_s`` (its time_boot_ms); Pa, degC."""
+
+    pressure_pa: float
+    temperature_c: float | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class TimeSync(SampleBase):
     """MAVLink TIMESYNC: ``tc1_ns`` (0 in a request) and ``ts1_ns``, ns.
 
@@ -119,4 +128,5 @@ class TimeSync(SampleBase):
     ts1_ns: int
 
 
-Sample = ImuSample | GnssFix | RadarAltitude | DopplerVelocity | AttitudeReference | TimeSync
+Sample = (ImuSample | GnssFix | RadarAltitude | DopplerVelocity | AttitudeReference | BaroPressure
+          | TimeSync)

@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 
 from drivers.counters import Counters, Reason
-from drivers.samples import (AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample,
+from drivers.samples import (AttitudeReference, BaroPressure, DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample,
                              TimeSync)
 
 G0_MPS2 = 9.80665  # standard gravity
@@ -25,6 +25,8 @@ class Limits:
     max_gnss_speed_mps: float = 1_000.0
     max_radar_height_m: float = 20_000.0
     max_doppler_speed_mps: float = 1_000.0
+    min_pressure_pa: float = 1_000.0      # about 31 km
+    max_pressure_pa: float = 120_000.0    # below the lowest sea-level pressure recorded + margin
 
 
 def _finite(*values: float | None) -> bool:
@@ -85,6 +87,12 @@ def _check_attitude(s: AttitudeReference, lim: Limits) -> Reason | None:
     return None if all(abs(a) <= 2.0 * math.pi for a in angles) else Reason.OUT_OF_RANGE
 
 
+def _check_baro(s: BaroPressure, lim: Limits) -> Reason | None:
+    if not _finite(s.pressure_pa, s.temperature_c):
+        return Reason.NON_FINITE
+    return None if lim.min_pressure_pa <= s.pressure_pa <= lim.max_pressure_pa else Reason.OUT_OF_RANGE
+
+
 def check(sample: Sample, lim: Limits) -> Reason | None:
     """Reason to reject ``sample`` under ``lim``, or None if it passes.
 
@@ -103,6 +111,8 @@ def check(sample: Sample, lim: Limits) -> Reason | None:
         return _check_radar(sample, lim)
     if isinstance(sample, AttitudeReference):
         return _check_attitude(sample, lim)
+    if isinstance(sample, BaroPressure):
+        return _check_baro(sample, lim)
     return _check_doppler(sample, lim)
 
 

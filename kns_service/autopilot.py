@@ -48,6 +48,7 @@ PX4_ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "MOCAP")
 DEFAULT_GNSS_RATE_HZ = 5.0
 DEFAULT_RVS_RATE_HZ = 10.0
 DEFAULT_ATTITUDE_RATE_HZ = 10.0
+DEFAULT_BARO_RATE_HZ = 10.0
 # what is asked when the IMU message asked for is refused, in this order (RAW_IMU: ArduPilot's
 # mg and mrad/s, the default raw_imu scale)
 IMU_FALLBACK = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU")
@@ -117,6 +118,9 @@ class StreamRatesConfig:
                                       doc="ATTITUDE (the autopilot's attitude: an in-motion "
                                           "alignment); default: 10 when the FC link takes "
                                           "'attitude', else 0")
+    scaled_pressure_hz: float | None = param(None, min=0.0, max=100.0, unit="Hz",
+                                             doc="SCALED_PRESSURE (the barometer); default: "
+                                                 "10 when the FC link fuses 'baro', else 0")
     system_time_hz: float = param(1.0, min=0.0, max=50.0, unit="Hz",
                                   doc="SYSTEM_TIME (its time_boot_ms going back = a reboot)")
     timesync_hz: float | None = param(None, min=0.0, max=50.0, unit="Hz",
@@ -238,6 +242,8 @@ def stream_plan(ap: AutopilotConfig, fc_kinds, imu_rate_hz: float,
                "warning"),
               ("ATTITUDE", rate(s.attitude_hz, "attitude", DEFAULT_ATTITUDE_RATE_HZ), 0.0,
                "notice"),
+              ("SCALED_PRESSURE", rate(s.scaled_pressure_hz, "baro", DEFAULT_BARO_RATE_HZ), 0.0,
+               "warning"),
               ("SYSTEM_TIME", s.system_time_hz, 0.0, "notice"),
               ("TIMESYNC", s.timesync_hz if s.timesync_hz is not None else
                (1.0 if timesync and PROFILES[ap.profile].timesync_stream else 0.0), 0.0,

@@ -38,13 +38,16 @@ from .configschema import (ConfigError, build, build_file, load_toml, merge_tabl
 from .fusion import FusionConfig
 
 PROTOCOLS = ("mavlink", "kns-frames", "ubx", "nmea")
-KINDS = ("imu", "gnss", "radar", "doppler", "attitude")
+KINDS = ("imu", "gnss", "radar", "doppler", "attitude", "baro")
 PROTOCOL_KINDS = {
     "mavlink": KINDS,
     "kns-frames": ("imu", "radar", "doppler"),
     "ubx": ("gnss",),
     "nmea": ("gnss",),
 }
+# what an input without ``kinds`` fuses: all its protocol provides but the barometer, which
+# only a filter with fusion.filter.baro.enabled uses (and asking for it costs a stream)
+OPT_IN_KINDS = ("baro",)
 URL_SCHEMES = ("udp", "udpout", "tcp", "serial")
 ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "GPS", "GPS_INS", "MOCAP", "LIDAR",
                    "AUTOPILOT")
@@ -63,6 +66,7 @@ class LatencyConfig:
     radar: float = param(0.0, min=0.0, max=5.0, unit="s")
     doppler: float = param(0.0, min=0.0, max=5.0, unit="s")
     attitude: float = param(0.0, min=0.0, max=5.0, unit="s")
+    baro: float = param(0.0, min=0.0, max=5.0, unit="s")
 
     def of(self, kind: str) -> float:
         """Latency of ``kind`` (one of KINDS), s."""
@@ -141,8 +145,8 @@ class InputConfig:
     protocol: str = param("mavlink", choices=PROTOCOLS)
     kinds: tuple[str, ...] | None = param(None, choices=KINDS,
                                           doc="sample kinds fused from this input; default: "
-                                              "all the protocol provides; [] = none (a link "
-                                              "for outputs and TIMESYNC only)")
+                                              "all the protocol provides but 'baro'; [] = "
+                                              "none (a link for outputs and TIMESYNC only)")
     fc: bool = param(False, doc="the flight-controller link (mavlink): outputs, HEARTBEAT, "
                                 "TIMESYNC go here unless [output] link says otherwise")
     clock: str = param("", doc="clock domain of the device timestamps; inputs naming the "
@@ -168,7 +172,9 @@ class InputConfig:
     @property
     def fused_kinds(self) -> tuple[str, ...]:
         """The kinds taken from this input."""
-        return PROTOCOL_KINDS[self.protocol] if self.kinds is None else self.kinds
+        if self.kinds is None:
+            return tuple(k for k in PROTOCOL_KINDS[self.protocol] if k not in OPT_IN_KINDS)
+        return self.kinds
 
 
 @dataclass(frozen=True)

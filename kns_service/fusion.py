@@ -9,8 +9,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from drivers.samples import AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, BaroPressure, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 
+from .aiding.baro import BaroControl
 from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
@@ -192,12 +193,13 @@ class FusionCore:
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
-                         "heading": 0, "heading_fused": 0,
+                         "heading": 0, "heading_fused": 0, "baro": 0, "baro_fused": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
         self.heading: HeadingControl | None = None
+        self.baro: BaroControl | None = None
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -230,6 +232,8 @@ class FusionCore:
                 if sample.valid:
                     self._reference = (t_valid_s, sample)
                     self._push_heading(sample, t_valid_s)
+            elif isinstance(sample, BaroPressure):
+                self._push_baro(sample, t_valid_s)
             if self.filter is not None:
                 self._note_consistency()
         if self.t_s is not None:
@@ -243,6 +247,14 @@ class FusionCore:
         self.counters["heading"] += 1
         if self.heading.push(self.filter, t_s, r.roll_rad, r.pitch_rad, r.yaw_rad):
             self.counters["heading_fused"] += 1
+
+    def _push_baro(self, s: BaroPressure, t_s: float) -> None:
+        """A barometric pressure (aiding.baro), once aligned."""
+        self.counters["baro"] += 1
+        if self.baro is None or self.filter is None or not s.valid:
+            return
+        if self.baro.push(self.filter, t_s, s.source, s.pressure_pa):
+            self.counters["baro_fused"] += 1
 
     def _increments(self, s: ImuSample):
         """(dtheta_b rad, dv_b m/s, dt s) over the sample's own interval, or None (the first
@@ -419,6 +431,8 @@ class FusionCore:
             self.filter.couple_tilt_to_accel_bias()
         self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown)
         self.rvs = RvsControl(fcfg, 1, self.terrain)
+        if "baro_bias" in self.filter.layout and "dr" in self.filter.layout:
+            self.baro = BaroControl(fcfg.baro)
         if fcfg.heading.enabled and "psi" in self.filter.layout:
             self.heading = HeadingControl(fcfg.heading)
         if "wind" in self.filter.layout:

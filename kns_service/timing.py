@@ -225,7 +225,7 @@ class TimesyncEstimator:
 
 
 KIND_OF = {"ImuSample": "imu", "GnssFix": "gnss", "RadarAltitude": "radar",
-           "DopplerVelocity": "doppler", "AttitudeReference": "attitude"}
+           "DopplerVelocity": "doppler", "AttitudeReference": "attitude", "BaroPressure": "baro"}
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,10 @@ from .sitl_report import analyse_flight, table
 
 
 def _set(doc: dict, dotted: str, value) -> None:
+    """``a.b.c`` into nested tables; a number indexes an array of tables (``input.0.kinds``)."""
     keys = dotted.split(".")
     for k in keys[:-1]:
-        doc = doc.setdefault(k, {})
+        doc = doc[int(k)] if isinstance(doc, list) else doc.setdefault(k, {})
     doc[keys[-1]] = value
 
 

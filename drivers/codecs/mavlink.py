@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drivers.codecs.framing import Deframer
 from drivers.counters import Counters, Reason
-from drivers.samples import (AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample,
+from drivers.samples import (AttitudeReference, BaroPressure, DopplerVelocity, GnssFix, ImuSample, RadarAltitude, Sample,
                              TimeSync, Vec3)
 from drivers.validation import G0_MPS2, Limits, admit
 
@@ -33,6 +33,9 @@ _V1_OVERHEAD = 8  # MAVLink 1 header (6) + CRC (2), bytes
 _V2_OVERHEAD = 12  # MAVLink 2 header (10) + CRC (2), bytes, without the signature
 _MG_TO_MPS2 = G0_MPS2 * 1e-3
 _HIGHRES_IMU_ACC_GYRO = 0x3F  # fields_updated bits of x/y/z acc and gyro
+_HIGHRES_IMU_ABS_PRESSURE = 0x200        # HIGHRES_IMU fields_updated bits
+_HIGHRES_IMU_TEMPERATURE = 0x1000
+HIGHRES_BARO_INTERVAL_S = 0.1            # a barometer from HIGHRES_IMU at most at 10 Hz
 _U16_UNKNOWN = 0xFFFF
 _U8_UNKNOWN = 0xFF
 
@@ -145,6 +148,7 @@ class MavlinkCodec:
         self.limits = limits
         self.counters = counters if counters is not None else Counters()
         self.observer = observer
+        self._baro_t: dict[str, float] = {}   # source -> device time of its last barometer
         self._deframer = _MavlinkDeframer(source, self.counters, mavlink.MAVLink(None), config.signing_key,
                                           config.datagrams)
         self._seq: dict[tuple[int, int], int] = {}
@@ -167,6 +171,8 @@ class MavlinkCodec:
             "OPTICAL_FLOW": self._optical_flow,
             "TIMESYNC": self._timesync,
             "ATTITUDE": self._attitude,
+            "SCALED_PRESSURE": self._scaled_pressure,
+            "SCALED_PRESSURE2": self._scaled_pressure,
         }
 
     @property
@@ -258,6 +264,18 @@ class MavlinkCodec:
             _vec(m.xacc, m.yacc, m.zacc),
             m.fields_updated & _HIGHRES_IMU_ACC_GYRO == _HIGHRES_IMU_ACC_GYRO,
         )
+        # its abs_pressure (ArduPilot fills it from its first barometer): a barometer with no
+        # stream of its own, at most every HIGHRES_BARO_INTERVAL_S of device time
+        if m.fields_updated & _HIGHRES_IMU_ABS_PRESSURE:
+            src, t_dev = f"{self.source}/HIGHRES_IMU:{m.id}/baro", m.time_usec / 1e6
+            last = self._baro_t.get(src)
+            if last is None or not 0.0 <= t_dev - last < HIGHRES_BARO_INTERVAL_S - 1e-6:
+                self._baro_t[src] = t_dev
+                baro = BaroPressure(t_device_s=t_dev, t_rx_s=t_rx, source=src,
+                                    pressure_pa=m.abs_pressure * 100.0,
+                                    temperature_c=m.temperature
+                                    if m.fields_updated & _HIGHRES_IMU_TEMPERATURE else None)
+                admit(out, baro, self.limits, self.counters)
 
     def _scaled_imu(self, m, t_rx: float, out: list[Sample]) -> None:
         self._imu(
@@ -359,6 +377,12 @@ class MavlinkCodec:
                                 source=f"{self.source}/ATTITUDE", roll_rad=m.roll,
                                 pitch_rad=m.pitch, yaw_rad=m.yaw)
         admit(out, att, self.limits, self.counters)
+
+    def _scaled_pressure(self, m, t_rx: float, out: list[Sample]) -> None:
+        baro = BaroPressure(t_device_s=m.time_boot_ms / 1e3, t_rx_s=t_rx,
+                            source=f"{self.source}/{m.get_type()}", pressure_pa=m.press_abs * 100.0,
+                            temperature_c=m.temperature / 100.0)
+        admit(out, baro, self.limits, self.counters)
 
     def _distance_sensor(self, m, t_rx: float, out: list[Sample]) -> None:
         src = f"{self.source}/DISTANCE_SENSOR:{m.id}"

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..aiding.baro import BaroConfig
 from ..aiding.drag import DragConfig
 from ..aiding.heading import HeadingConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
@@ -82,6 +83,7 @@ class FilterConfig:
     radar_altitude: RadarAltitudeConfig = param(default_factory=RadarAltitudeConfig)
     drag: DragConfig = param(default_factory=DragConfig)
     heading: HeadingConfig = param(default_factory=HeadingConfig)
+    baro: BaroConfig = param(default_factory=BaroConfig)
     model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
     initial: InitialSigma = param(default_factory=InitialSigma)
 
@@ -92,7 +94,8 @@ class FilterConfig:
             ("mg",) if self.gyro_misalignment else ())
         rvs = FULL_RVS_BLOCKS if self.rvs_states else ()
         drag = DRAG_BLOCKS if self.drag.enabled else ()
-        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag
+        baro = ("baro_bias",) if self.baro.enabled else ()
+        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag + baro
 
     @classmethod
     def paper(cls) -> "FilterConfig":
@@ -146,13 +149,16 @@ class NavFilter:
         self.q_psd = noise_psd(self.layout, cfg.model)
         if "wind" in self.layout:
             self.q_psd[self.layout["wind"]] = cfg.drag.wind_psd_m2ps3
+        if "baro_bias" in self.layout:
+            self.q_psd[self.layout["baro_bias"]] = cfg.baro.bias_psd_m2ps
         self.est = SensorEstimates(np.zeros((B, 3)), np.zeros((B, 3)), np.zeros((B, 3)),
                                    np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s),
                                    {"mg": np.zeros((B, 6)), "gamma": np.zeros((B, 3)),
                                     "tau_rvs": np.full((B, 1), cfg.doppler.latency_s),
                                     "k_rvs": np.zeros((B, 1)), "wind": np.zeros((B, 2)),
                                     "drag_mu": np.tile(cfg.drag.mu_per_s, (B, 1)),
-                                    "drag_c": np.zeros((B, 2))})
+                                    "drag_c": np.zeros((B, 2)),
+                                    "baro_bias": np.zeros((B, 1))})
         # what the GNSS latency is reset to at an in-motion heading alignment (value s,
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
@@ -201,6 +207,7 @@ class NavFilter:
         put("wind", [self.cfg.drag.wind_sigma_mps] * 2)
         put("drag_mu", [self.cfg.drag.mu_sigma_per_s] * 2)
         put("drag_c", [self.cfg.drag.offset_sigma_mps2] * 2)
+        put("baro_bias", self.cfg.baro.bias_sigma_m)
         put("gnss_pb", [m.gnss_pos_sys_h_sigma_m, m.gnss_pos_sys_h_sigma_m,
                         m.gnss_pos_sys_v_sigma_m])
         if "gnss_pc" in L:
@@ -410,7 +417,7 @@ class NavFilter:
             e.accel_scale = e.accel_scale + x[:, L["sa"]]
         if "tau_gnss" in L:
             e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
-        for name in ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS:
+        for name in ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS + ("baro_bias",):
             if name in L:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
         if "mg" in L:

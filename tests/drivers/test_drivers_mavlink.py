@@ -340,3 +340,36 @@ def test_many_bytes_of_no_frame_before_the_first_are_a_warning(caplog):
             codec.feed(b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n" * 2,
                        5.0 + k)
     assert "WARNING" in [r.levelname for r in caplog.records]
+
+
+def test_scaled_pressure_is_a_barometer_in_pa():
+    from drivers.samples import BaroPressure
+    tx = Sender()
+    out, codec = decode(tx.frame("scaled_pressure", 12_345, 945.25, 0.1, 2871))
+    assert len(out) == 1 and isinstance(out[0], BaroPressure)
+    b = out[0]
+    assert (b.source, b.t_device_s, b.pressure_pa, b.temperature_c) == (
+        "fc/SCALED_PRESSURE", 12.345, pytest.approx(94525.0), pytest.approx(28.71))
+    out, _ = decode(tx.frame("scaled_pressure", 1, float("nan"), 0.0, 2000))
+    assert out == []                                                   # non-finite: rejected
+
+
+def test_highres_imu_abs_pressure_is_a_barometer_at_most_at_10_hz():
+    from drivers.samples import BaroPressure
+    # GIVEN ArduPilot's HIGHRES_IMU at 200 Hz with abs_pressure and temperature (0x1FFF)
+    tx = Sender()
+    codec = MavlinkCodec("fc")
+    got = []
+    for k in range(100):                                          # 0.5 s
+        got += codec.feed(tx.frame("highres_imu", 1_000_000 + 5_000 * k, 0.1, -0.2, -9.8,
+                                   0.01, 0.02, -0.03, 0, 0, 0, 945.0 + 0.01 * k, 0, 600.0,
+                                   28.5, 0x1FFF, 0), 1.0 + 0.005 * k)
+    baro = [s for s in got if isinstance(s, BaroPressure)]
+    # THEN every IMU sample, and a barometer every 0.1 s of device time
+    assert sum(isinstance(s, ImuSample) for s in got) == 100
+    assert [round(b.t_device_s, 3) for b in baro] == [1.0, 1.1, 1.2, 1.3, 1.4]
+    assert baro[1].pressure_pa == pytest.approx(94520.0, abs=0.1)
+    assert baro[0].source == "fc/HIGHRES_IMU:0/baro" and baro[0].temperature_c == pytest.approx(28.5)
+    # AND without the abs_pressure bit (0x3F: acc and gyro only) no barometer
+    out, _ = decode(highres(tx))
+    assert not any(isinstance(s, BaroPressure) for s in out)
