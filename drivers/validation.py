@@ -130,34 +130,54 @@ class StuckDetector:
     """Frozen sensor outputs: a measurement repeated bit for bit more than ``max_repeats``
     times in a row. Real GNSS velocities and Doppler velocities carry noise well above
     their resolution, so an exact repetition means a stuck device or a stale buffer
-    re-sent (a GNSS velocity of exactly zero is a receiver's static hold and passes); a
-    speed and course without a vertical velocity (GPS_RAW_INT) are coarse enough to repeat
-    in steady flight, so there the whole fix, its position too, must repeat.
+    re-sent (a GNSS velocity of exactly zero is a receiver's static hold and passes).
+    A GNSS velocity repeated while the fixes' positions advance by just that velocity is
+    steady motion, not a frozen output (a noiseless simulator's GNSS -- ArduCopter SITL at
+    8 m/s, or descending at 0.5 m/s -- or a coarse speed and course, GPS_RAW_INT's cm/s):
+    a run is stuck only when the displacement since its first fix differs from velocity x
+    time by more than ``STEADY_TOLERANCE_M`` + ``STEADY_TOLERANCE_FRACTION`` of it.
     Checked per source on valid samples: GNSS velocity (NED, m/s), Doppler
     velocity (antenna axes, m/s) and radar height (m, with a longer run: the height
     repeats at its centimetre resolution in level flight)."""
+
+    STEADY_TOLERANCE_M = 1.0
+    STEADY_TOLERANCE_FRACTION = 0.2
 
     def __init__(self, max_repeats: int = 3, max_height_repeats: int = 20) -> None:
         self.max_repeats, self.max_height_repeats = max_repeats, max_height_repeats
         self._last: dict[tuple[str, str], object] = {}
         self._runs: dict[tuple[str, str], int] = {}
+        self._first: dict[tuple[str, str], GnssFix] = {}      # the first fix of a run
 
     def _key(self, s: Sample):
         if not s.valid:
             return None, 0
         if isinstance(s, GnssFix):             # zero: a receiver's static hold, not stuck
             v = s.v_ned_mps if s.v_ned_mps and any(x for x in s.v_ned_mps if x) else None
-            if v is not None and v[2] is None:
-                # speed and course only (GPS_RAW_INT: cm/s, 0.01 deg): in steady flight
-                # they repeat at their resolution (ArduCopter SITL at 8 m/s: 2 s of the same
-                # values); frozen is the whole fix repeated, its position too
-                return (v, s.lat_rad, s.lon_rad, s.h_m), self.max_repeats
             return v, self.max_repeats
         if isinstance(s, DopplerVelocity):
             return (s.vx_a_mps, s.vz_a_mps), self.max_repeats
         if isinstance(s, RadarAltitude):
             return s.height_m, self.max_height_repeats
         return None, 0
+
+    def _steady(self, a: GnssFix, b: GnssFix) -> bool:
+        """Whether fix ``b`` lies where ``a`` moving at their common velocity would be."""
+        ta = a.t_valid_s if a.t_valid_s is not None else a.t_device_s
+        tb = b.t_valid_s if b.t_valid_s is not None else b.t_device_s
+        dt = tb - ta
+        if not dt > 0.0:
+            return False
+        r = 6378137.0 + (b.h_m or 0.0)
+        d = [(b.lat_rad - a.lat_rad) * r, (b.lon_rad - a.lon_rad) * r * math.cos(b.lat_rad)]
+        v = list(b.v_ned_mps)
+        if v[2] is not None and a.h_m is not None and b.h_m is not None:
+            d.append(a.h_m - b.h_m)
+        else:
+            v = v[:2]
+        expect = [x * dt for x in v]
+        miss = math.dist(d, expect)
+        return miss <= self.STEADY_TOLERANCE_M + self.STEADY_TOLERANCE_FRACTION * math.hypot(*expect)
 
     def stuck(self, s: Sample) -> bool:
         """Whether ``s`` repeats its source's value more than the allowed run."""
@@ -167,4 +187,9 @@ class StuckDetector:
         key = (s.source, type(s).__name__)     # one MAVLink message may carry two kinds
         run = self._runs.get(key, 0) + 1 if self._last.get(key) == value else 0
         self._last[key], self._runs[key] = value, run
+        if isinstance(s, GnssFix):
+            if run == 0:
+                self._first[key] = s
+            elif run > limit and self._steady(self._first[key], s):
+                return False
         return run > limit

@@ -4,6 +4,7 @@ core bridging an IMU gap and lost IMU samples, the calibration round trip throug
 filter, the calibration file's atomic write, and the fault plan's validation."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -57,13 +58,24 @@ def test_stuck_detector():
     assert [det.stuck(fix) for _ in range(6)] == [False] * 4 + [True] * 2
     still = GnssFix(t_device_s=0, t_rx_s=0, source="g", lat_rad=1, lon_rad=1, h_m=1, v_ned_mps=(0.0, 0.0, 0.0))
     assert not any(det.stuck(still) for _ in range(10))             # a receiver's static hold
-    # speed and course only (GPS_RAW_INT, cm/s): repeated at their resolution in steady
-    # flight while the position moves (ArduCopter SITL at 8 m/s, issue 17): not stuck ...
-    cruise = [GnssFix(t_device_s=0, t_rx_s=0, source="r", lat_rad=1 + k * 1e-7, lon_rad=1,
-                      h_m=1, v_ned_mps=(8.0, 0.0, None)) for k in range(10)]
+    # a velocity repeated while the position advances by just that velocity is steady
+    # motion (a noiseless simulator's GNSS: ArduCopter SITL at 8 m/s north, issue 17) ...
+    r = 6378137.0
+    cruise = [GnssFix(t_device_s=0.2 * k, t_rx_s=0, source="r", lat_rad=1 + 1.6 * k / r, lon_rad=1,
+                      h_m=0.0, v_ned_mps=(8.0, 0.0, d), t_valid_s=0.2 * k)
+              for k in range(10) for d in [None]]
     assert not any(det.stuck(f) for f in cruise)
-    # ... the whole fix repeated is
-    assert [det.stuck(cruise[-1]) for _ in range(5)] == [False] * 3 + [True] * 2
+    descent = [GnssFix(t_device_s=0.2 * k, t_rx_s=0, source="d", lat_rad=1, lon_rad=1,
+                       h_m=30.0 - 0.1 * k, v_ned_mps=(0.0, 0.0, 0.5), t_valid_s=0.2 * k)
+               for k in range(10)]
+    assert not any(det.stuck(f) for f in descent)
+    # ... the whole fix repeated is not, nor a velocity held while the position moves otherwise
+    frozen = [dataclasses.replace(cruise[-1], t_device_s=2.0 + 0.2 * k, t_valid_s=2.0 + 0.2 * k)
+              for k in range(5)]
+    assert [det.stuck(f) for f in frozen] == [False] * 3 + [True] * 2
+    turning = [GnssFix(t_device_s=0.2 * k, t_rx_s=0, source="t", lat_rad=1, lon_rad=1 + 1.6 * k / r,
+                       h_m=0.0, v_ned_mps=(8.0, 0.0, 0.0), t_valid_s=0.2 * k) for k in range(8)]
+    assert [det.stuck(f) for f in turning] == [False] * 4 + [True] * 4
     # one message giving two kinds (OPTICAL_FLOW: velocity and height) is tracked per kind
     vel = DopplerVelocity(t_device_s=0, t_rx_s=0, source="o", vx_a_mps=45.0, vz_a_mps=0.2)
     alt = RadarAltitude(t_device_s=0, t_rx_s=0, source="o", height_m=500.0)
