@@ -16,6 +16,7 @@ from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
 from .aiding.heading import HeadingControl
+from .aiding.zupt import ZuptControl
 from .aiding.rvs_control import RvsControl
 from .aiding.terrain import FlatTerrain, GridTerrain
 from .configschema import param
@@ -194,12 +195,14 @@ class FusionCore:
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
                          "heading": 0, "heading_fused": 0, "baro": 0, "baro_fused": 0,
+                         "zupt": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
         self.heading: HeadingControl | None = None
         self.baro: BaroControl | None = None
+        self.zupt: ZuptControl | None = None
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -342,6 +345,10 @@ class FusionCore:
                 and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
             self.counters["drag"] += 1
             self._note_consistency()
+        if self.zupt is not None and self.zupt.push(
+                self.filter, dth, dv, dt,
+                height_aided=self.modes.mode == "gnss" or self.baro is not None):
+            self.counters["zupt"] += 1
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
@@ -433,6 +440,8 @@ class FusionCore:
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "baro_bias" in self.filter.layout and "dr" in self.filter.layout:
             self.baro = BaroControl(fcfg.baro)
+        if fcfg.zupt.enabled and "dv" in self.filter.layout:
+            self.zupt = ZuptControl(fcfg.zupt, h)
         if fcfg.heading.enabled and "psi" in self.filter.layout:
             self.heading = HeadingControl(fcfg.heading)
         if "wind" in self.filter.layout:

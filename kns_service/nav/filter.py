@@ -15,6 +15,7 @@ import numpy as np
 from ..aiding.baro import BaroConfig
 from ..aiding.drag import DragConfig
 from ..aiding.heading import HeadingConfig
+from ..aiding.zupt import ZuptConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
 from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
@@ -84,6 +85,7 @@ class FilterConfig:
     drag: DragConfig = param(default_factory=DragConfig)
     heading: HeadingConfig = param(default_factory=HeadingConfig)
     baro: BaroConfig = param(default_factory=BaroConfig)
+    zupt: ZuptConfig = param(default_factory=ZuptConfig)
     model: ErrorModelConfig = param(default_factory=ErrorModelConfig)
     initial: InitialSigma = param(default_factory=InitialSigma)
 
