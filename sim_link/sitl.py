@@ -265,7 +265,7 @@ class FlightError(RuntimeError):
 class Series:
     """Everything the ground station recorded (monotonic s of this process)."""
 
-    truth: list = field(default_factory=list)        # t, lat_e7, lon_e7, alt_m
+    truth: list = field(default_factory=list)        # t, lat_e7, lon_e7, alt_m, roll, pitch, yaw (rad)
     ekf_gpi: list = field(default_factory=list)      # t, time_boot_ms, lat_e7, lon_e7, alt_mm, vn, ve, vd (cm/s)
     kns_gpi: list = field(default_factory=list)      # t, time_boot_ms, lat_e7, lon_e7, alt_mm, vn, ve, vd
     kns_odom: list = field(default_factory=list)     # t, time_usec, x, y, z, quality, reset_counter
@@ -344,7 +344,7 @@ class Gcs:
             if m.get_srcSystem() != 1:
                 continue
             if typ == "SIM_STATE":
-                s.truth.append((t, m.lat_int, m.lon_int, m.alt))
+                s.truth.append((t, m.lat_int, m.lon_int, m.alt, m.roll, m.pitch, m.yaw))
             elif typ == "GLOBAL_POSITION_INT":
                 row = (t, m.time_boot_ms, m.lat, m.lon, m.alt, m.vx, m.vy, m.vz)
                 (s.kns_gpi if comp == KNS_COMPONENT else s.ekf_gpi).append(row)
@@ -472,7 +472,7 @@ class Gcs:
     def true_ne(self, t0_latlon) -> tuple[float, float] | None:
         if not self.s.truth:
             return None
-        _, lat, lon, _ = self.s.truth[-1]
+        _, lat, lon = self.s.truth[-1][:3]
         return ne_m(lat, lon, *t0_latlon)
 
 
@@ -528,6 +528,7 @@ def fly(variant: str, out: Path, plan: Plan) -> dict:
             if abs(got - value) > 1e-3 * max(1.0, abs(value)):
                 raise FlightError(f"parameter {name} is {got:g}, not {value:g}")
         gcs.param(OUTAGE_PARAM[variant])
+        gcs.param("SIM_GPS1_LAG_MS")       # the GNSS lag KNS's config compensates (recorded)
         for msg_id, hz in RECORDED_STREAMS.items():
             gcs.set_interval(msg_id, hz)
         _cpu_sampler(daemon, series, gcs)

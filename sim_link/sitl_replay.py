@@ -96,6 +96,7 @@ def replay_flight(flight: Path, config: Path | None = None, overrides=()) -> dic
             last = row[0]
     rec["series"]["kns_gpi"] = thinned
     res = analyse_flight(rec, "", pipe.stats())
+    res["_record"] = rec
     res["replay_config"] = text
     res["notices"] = [n for n in getattr(pipe.core, "notices", [])][-40:]
     return res
@@ -107,8 +108,12 @@ def main(argv=None) -> int:
     p.add_argument("--config", type=Path)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--full", action="store_true", help="print every figure, not the row")
+    p.add_argument("--series", type=Path, help="write the series with the replayed solution here")
     args = p.parse_args(argv)
     res = replay_flight(args.flight, args.config, args.set)
+    rec = res.pop("_record")
+    if args.series:
+        args.series.write_text(json.dumps(rec))
     row = table({res["variant"]: res})
     own = {k: v for k, v in row.items() if k.startswith("KNS")}
     out = res if args.full else {"kns": own, "outage": res["estimates"]["kns"].get("outage"),

@@ -3,14 +3,17 @@
 A multirotor's thrust is along its body z axis, so the horizontal body components of its
 specific force are the rotor drag, proportional to the air-relative body velocity:
 
-    f_b,xy = -diag(mu) [C_bn (v_n - w_n)]_xy + c + noise
+    f_b,xy = -diag(mu) u - diag(k) |u| u + c + noise,    u = [C_bn (v_n - w_n)]_xy
 
-with mu (1/s) the drag coefficient per body axis, w_n the horizontal wind (NE, m/s) and c
+with mu (1/s) the drag coefficient per body axis (rotor / momentum drag, linear), k (1/m)
+a configured quadratic (body, parasitic) drag coefficient per axis, 0 by default (ArduCopter
+SITL's quad: mu 0.26 /s, k 0.032 /m, fitted to its flight with GNSS: residual 0.03 m/s^2
+against 0.13 for the linear model alone), w_n the horizontal wind (NE, m/s) and c
 (m/s^2) the constant part (thrust axis vs IMU axes, body-fixed aerodynamics). The
 measurement is the compensated specific force averaged over a window, against the INS
 velocity and attitude at the window's middle. With the estimates (mu^, w^, c^), the
-residuals x_mu = mu - mu^, x_w = w - w^, x_c = c - c^ and M = diag(mu^) [C_bn^]_xy,
-z = f^ - f_meas is to first order:
+residuals x_mu = mu - mu^, x_w = w - w^, x_c = c - c^ and M = G [C_bn^]_xy with
+G = d(-f)/du = diag(mu^) + diag(k) (|u| I + u u^T / |u|), z = f^ - f_meas is to first order:
 
     dz/d(dv)  = -M              dz/d(psi) = M [(v_n - w_n) x]
     dz/d(w)   = -M[:, NE]       dz/d(mu)  = diag(v_rel_b,xy)
@@ -40,6 +43,10 @@ class DragConfig:
     mu_per_s: tuple[float, float] = param((0.2, 0.2), min=0.0, max=5.0, unit="1/s",
                                           doc="nominal drag coefficient, body x and y")
     mu_sigma_per_s: float = param(0.1, min=0.0, unit="1/s")
+    quadratic_per_m: tuple[float, float] = param((0.0, 0.0), min=0.0, max=1.0, unit="1/m",
+                                                 doc="quadratic (body) drag coefficient k, "
+                                                     "body x and y: f = -mu u - k |u| u "
+                                                     "(not estimated)")
     offset_sigma_mps2: float = param(0.3, min=0.0, unit="m/s^2",
                                      doc="constant part c (thrust axis vs IMU axes)")
     wind_sigma_mps: float = param(3.0, min=0.0, unit="m/s", doc="initial wind, per axis")
@@ -60,9 +67,15 @@ def drag_measurement(nav, layout, t_s: float, f_b_mps2, cfg: DragConfig):
     v_rel_n = v_n - w_n
     v_rel_b = np.einsum("bij,bj->bi", C_bn, v_rel_n)
     f_xy = np.asarray(f_b_mps2, float)[:, :2]
-    f_hat = -mu * v_rel_b[:, :2] + nav.est.extra["drag_c"]
+    u = v_rel_b[:, :2]
+    k = np.asarray(cfg.quadratic_per_m, float)
+    speed = np.linalg.norm(u, axis=-1)
+    f_hat = -mu * u - k * speed[:, None] * u + nav.est.extra["drag_c"]
     z = f_hat - f_xy
-    M = mu[:, :, None] * C_bn[:, :2, :]
+    # G = d(-f^)/du = diag(mu) + diag(k) (|u| I + u u^T / |u|)
+    uu = np.einsum("bi,bj->bij", u, u) / np.maximum(speed, 1e-9)[:, None, None]
+    G = (mu[:, :, None] * np.eye(2) + k[None, :, None] * (speed[:, None, None] * np.eye(2) + uu))
+    M = G @ C_bn[:, :2, :]
     B, eye = nav.B, np.broadcast_to(np.eye(2), (nav.B, 2, 2))
     H = np.zeros((B, 2, layout.n))
     H[:, :, layout["dv"]] = -M

@@ -36,18 +36,20 @@ def _filter(tr, wind_ne=(3.0, -2.0)):
     return f
 
 
-def _z(f):
+def _z(f, k=(0.0, 0.0)):
     _, dv_c = f.compensate(np.zeros((1, 3)), RAW_DV_B, WINDOW_S)
-    return drag_measurement(f, f.layout, f.t_s, dv_c / WINDOW_S, DragConfig())
+    return drag_measurement(f, f.layout, f.t_s, dv_c / WINDOW_S, DragConfig(quadratic_per_m=k))
 
 
+@pytest.mark.parametrize("k", [(0.0, 0.0), (0.03, 0.05)])
 @pytest.mark.parametrize("block,eps", [("dv", 0.05), ("wind", 0.05), ("drag_mu", 1e-3),
                                        ("drag_c", 0.01), ("ba", 0.01), ("sa", 1e-3),
                                        ("psi", 3e-3)])
-def test_drag_H_matches_finite_differences(paper_gnss_trajectory, block, eps):
+def test_drag_H_matches_finite_differences(paper_gnss_trajectory, block, eps, k):
+    """With the quadratic (body) drag term too (ArduCopter SITL's quad: k 0.032 /m)."""
     f0 = _filter(paper_gnss_trajectory)
     L = f0.layout
-    z0, H, R = _z(f0)
+    z0, H, R = _z(f0, k)
     assert np.allclose(R[0], np.eye(2) * DragConfig().sigma_mps2 ** 2)
     n = L[block].stop - L[block].start
     for i in range(2 if block in ("ba", "sa") else n):      # drag sees only x, y of ba, sa
@@ -57,7 +59,7 @@ def test_drag_H_matches_finite_differences(paper_gnss_trajectory, block, eps):
             # feedback of -eps: INS error +eps, sensor estimate -eps (its residual +eps)
             f.x[:, L[block].start + i] = -sign * eps
             f.feedback()
-            z.append(_z(f)[0])
+            z.append(_z(f, k)[0])
         fd = (z[0] - z[1])[0] / (2 * eps)       # central: second-order terms cancel
         col = H[0, :, L[block].start + i]
         assert np.abs(col).max() > 1e-3, (block, i, col)       # the case has a signal
