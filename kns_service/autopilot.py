@@ -356,6 +356,7 @@ class AutopilotLink:
         self.last_heartbeat_s = -math.inf
         self._boot_s: float | None = None            # its latest time_boot_ms (s) ...
         self._boot_heard_s = math.nan                # ... received then (monotonic s)
+        self._first_heard_s = math.nan               # its first HEARTBEAT (monotonic s)
         self._reboot_s = -math.inf
         self._queue: deque[_Command] = deque()
         self.received: dict[str, int] = {}          # messages from the autopilot, by name
@@ -410,6 +411,8 @@ class AutopilotLink:
         c.heartbeats += 1
         gap = t_s - self.last_heartbeat_s
         self.last_heartbeat_s = t_s
+        if not math.isfinite(self._first_heard_s):
+            self._first_heard_s = t_s
         if self.target is None:
             self.target = (msg.get_srcSystem(), msg.get_srcComponent())
             self.autopilot_type = msg.autopilot
@@ -655,6 +658,9 @@ class AutopilotLink:
             return
         if self._boot_s is not None and self._boot_s - (self._boot_heard_s - t0) < self.cfg.boot_grace_s:
             return                         # the window began while the autopilot booted
+        if self._boot_s is None and not t0 - self._first_heard_s >= self.cfg.boot_grace_s:
+            return                         # its uptime not known yet (no SYSTEM_TIME): as
+                                           # long after it was first heard
         span = t_s - t0
         for st in self.streams:
             if st.state not in ("accepted", "no_ack") or not t0 >= st.settled_s:

@@ -157,7 +157,10 @@ def analyse_flight(rec: dict, log: str = "", stats: dict | None = None) -> dict:
     plan = rec["plan"]
     res: dict = {"variant": rec["variant"], "error": rec["error"], "wall_s": _r(rec["wall_s"], 0)}
     t_c = ev.get("connected", 0.0)
-    res["events_s"] = {k: _r(v - t_c, 1) for k, v in ev.items()}
+    res["events_s"] = {k: _r(v - t_c, 1) for k, v in ev.items() if isinstance(v, float)}
+    if "left_guided_for" in ev:
+        res["left_guided_for"] = ev["left_guided_for"]
+    ev = {k: v for k, v in ev.items() if isinstance(v, float)}
     if not s["truth"]:
         res["error"] = res["error"] or "no SIM_STATE recorded"
         return res

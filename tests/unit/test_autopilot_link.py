@@ -162,7 +162,7 @@ def test_one_command_in_flight_acks_matched_and_retries_bounded():
 
 
 def test_refusal_low_rate_and_reboot_by_boot_time():
-    link, notices = make_link()
+    link, notices = make_link(boot_grace_s=0.0)   # an autopilot up for long (no SYSTEM_TIME)
     fc = Fc()
     link.on_message(fc.heartbeat(), 0.0)
     no_origin_yet(link, fc, 0.0)
@@ -324,5 +324,29 @@ def test_rates_are_not_judged_while_the_autopilot_boots():
             # THEN nothing is said while a window begins in its first 10 s of uptime
             assert not [n for n in notices if "HIGHRES_IMU" in n[1]], notices
     # AND once the windows lie after them, the low rate is reported as usual
+    assert [n for n in notices if "HIGHRES_IMU" in n[1]] == [
+        ("error", "KNS: HIGHRES_IMU 40/100 Hz: too slow to navigate")]
+
+
+def test_rates_are_not_judged_before_the_autopilot_says_its_uptime():
+    # GIVEN an autopilot heard at its boot whose SYSTEM_TIME has not come yet, streaming
+    # HIGHRES_IMU at 62 of 200 Hz (ArduCopter SITL 2 s after its first HEARTBEAT, issue 17)
+    link, notices = make_link(streams=("imu",), boot_grace_s=10.0)
+    fc = Fc()
+    link.on_message(fc.heartbeat(), 0.0)
+    no_origin_yet(link, fc, 0.0)
+    for cmd in decode(link.poll(0.0)):
+        link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), 0.01)
+    t = 0.0
+    while t < 14.0:
+        t = round(t + 0.025, 3)
+        link.on_message(fc.imu(), t)
+        if round(t * 1000) % 100 == 0:
+            for cmd in tick(link, fc, t):
+                link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), t)
+        if t == 10.5:
+            # THEN nothing is said within boot_grace_s of its first HEARTBEAT
+            assert not [n for n in notices if "HIGHRES_IMU" in n[1]], notices
+    # AND after it the low rate is reported (it may never send SYSTEM_TIME)
     assert [n for n in notices if "HIGHRES_IMU" in n[1]] == [
         ("error", "KNS: HIGHRES_IMU 40/100 Hz: too slow to navigate")]
