@@ -260,6 +260,10 @@ def _kns(rec, s, log, stats, ev) -> dict:
         span = odo[-1, 0] - odo[0, 0]
         out["odometry_hz_at_gcs"] = _r((len(odo) - 1) / span, 1)
         out["odometry_reset_counters"] = sorted({int(x) for x in odo[:, 6]})
+        if ev.get("armed"):
+            # discontinuities of the solution in flight (the GNSS acquisition comes before)
+            fl = odo[odo[:, 0] >= ev["armed"], 6]
+            out["odometry_resets_after_arming"] = int(np.count_nonzero(np.diff(fl))) if len(fl) > 1 else 0
         out["odometry_quality_min"] = int(odo[:, 5].min())
     return out
 

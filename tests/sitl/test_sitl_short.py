@@ -64,4 +64,5 @@ def test_nominal_flight_logs_no_warning(flight):
     assert f["kns"]["daemon_rc"] == 0
     # its ODOMETRY reached the ground station through ArduPilot at its 30 Hz
     assert f["kns"]["odometry_hz_at_gcs"] >= 20.0, f["kns"]
-    assert f["kns"]["odometry_reset_counters"] == [0] or len(f["kns"]["odometry_reset_counters"]) == 1
+    # and no discontinuity once armed (the GNSS acquisition's reset comes before)
+    assert f["kns"]["odometry_resets_after_arming"] == 0, f["kns"]["odometry_reset_counters"]
