@@ -141,7 +141,10 @@ VARIANT_PARAMS: dict[str, dict[str, float]] = {
                   "SERIAL_PASS1": 4, "SERIAL_PASS2": 2, "SERIAL_PASSTIMO": -1,
                   # KNS's HDOP is its horizontal sigma in metres (1.7 m with GNSS, the
                   # consumer-mems profile): above the default 1.4 ArduPilot will not arm
-                  "GPS_HDOP_GOOD": 250},
+                  "GPS_HDOP_GOOD": 250,
+                  # KNS's GPS_INPUT is predicted to its send time: no receiver lag for EKF3
+                  # to undo (the default took it 0.2 s old: 1.35 m RMS at 8 m/s)
+                  "GPS1_DELAY_MS": 10},
 }
 VARIANT_CONFIG = {"ekf3-alone": "ardupilot-sitl.toml", "odometry": "ardupilot-sitl.toml",
                   "gps_input": "ardupilot-sitl-gps-input.toml"}

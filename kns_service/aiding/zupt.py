@@ -46,10 +46,11 @@ class ZuptConfig:
     velocity_sigma_mps: float = param(0.01, min=0.0001, max=10.0, unit="m/s",
                                       doc="1 sigma of the zero velocity (a vehicle on its "
                                           "legs rocks a little)")
-    rate_sigma_dps: float = param(0.03, min=0.00001, max=10.0, unit="deg/s",
+    rate_sigma_dps: float = param(0.1, min=0.00001, max=10.0, unit="deg/s",
                                   doc="1 sigma of the window's mean rate about zero (its "
                                       "noise: ARW / sqrt(window); ArduCopter SITL landed: "
-                                      "0.01 gave a windowed NIS 4.5x the expected)")
+                                      "0.01 and 0.03 gave a windowed NIS 4.5x the expected; "
+                                      "its single samples reach 0.1-0.5 deg/s)")
     zero_rate: bool = param(True, doc="also the zero-rate update (the gyro biases)")
 
 
