@@ -31,26 +31,43 @@ class Reason(StrEnum):
     IGNORED = "ignored"  # well-formed message that maps to no sample (not logged)
 
 
+# reasons that are the device's own report of its state, not bad input: a receiver without
+# a fix yet (every boot, every GNSS outage) is counted, and its first rejection logged at
+# info level; the mode logic warns of what the missing fixes mean (gnss->inertial)
+DEVICE_STATE_REASONS = frozenset({Reason.FIX_TOO_LOW})
+
+
 class Counters:
     """Counts per source: accepted samples and each rejection reason.
 
-    The first rejection of each (source, reason) is logged as a warning, later ones at
-    debug level; ``ignored`` only at debug level.
+    The first rejection of each (source, reason) is logged as a warning (at info level for
+    the device-state reasons, ``DEVICE_STATE_REASONS``), later ones at debug level;
+    ``ignored`` only at debug level.
     """
 
     def __init__(self) -> None:
         self._counts: defaultdict[str, defaultdict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self._logged: set[tuple[str, str]] = set()   # (source, reason) logged at its level
 
     def accept(self, source: str) -> None:
         """Count one accepted sample of ``source``."""
         self._counts[source]["accepted"] += 1
 
-    def reject(self, source: str, reason: Reason, n: int = 1) -> None:
-        """Count ``n`` rejections of ``source`` for ``reason``."""
-        counts = self._counts[source]
-        first = reason.value not in counts and reason is not Reason.IGNORED
-        counts[reason.value] += n
-        log.log(logging.WARNING if first else logging.DEBUG, "%s: rejected %d (%s)", source, n, reason.value)
+    def reject(self, source: str, reason: Reason, n: int = 1, *, expected: str = "") -> None:
+        """Count ``n`` rejections of ``source`` for ``reason``. ``expected``: why these are
+        normal (e.g. bytes before the first frame of a stream joined mid-frame): logged at
+        info level, and the first unexplained one is still a warning."""
+        self._counts[source][reason.value] += n
+        key = (source, reason.value)
+        if expected:
+            log.log(logging.DEBUG if key in self._logged else logging.INFO,
+                    "%s: rejected %d (%s): %s", source, n, reason.value, expected)
+            return
+        first = key not in self._logged and reason is not Reason.IGNORED
+        self._logged.add(key)
+        level = (logging.DEBUG if not first else
+                 logging.INFO if reason in DEVICE_STATE_REASONS else logging.WARNING)
+        log.log(level, "%s: rejected %d (%s)", source, n, reason.value)
 
     def get(self, source: str, key: Reason | str) -> int:
         """Count of ``key`` (a Reason or ``"accepted"``) for ``source``."""

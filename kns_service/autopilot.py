@@ -48,6 +48,7 @@ PX4_ESTIMATOR_TYPES = ("UNKNOWN", "NAIVE", "VISION", "VIO", "MOCAP")
 DEFAULT_GNSS_RATE_HZ = 5.0
 DEFAULT_RVS_RATE_HZ = 10.0
 DEFAULT_ATTITUDE_RATE_HZ = 10.0
+DEFAULT_BARO_RATE_HZ = 10.0
 # what is asked when the IMU message asked for is refused, in this order (RAW_IMU: ArduPilot's
 # mg and mrad/s, the default raw_imu scale)
 IMU_FALLBACK = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU")
@@ -117,6 +118,9 @@ class StreamRatesConfig:
                                       doc="ATTITUDE (the autopilot's attitude: an in-motion "
                                           "alignment); default: 10 when the FC link takes "
                                           "'attitude', else 0")
+    scaled_pressure_hz: float | None = param(None, min=0.0, max=100.0, unit="Hz",
+                                             doc="SCALED_PRESSURE (the barometer); default: "
+                                                 "10 when the FC link fuses 'baro', else 0")
     system_time_hz: float = param(1.0, min=0.0, max=50.0, unit="Hz",
                                   doc="SYSTEM_TIME (its time_boot_ms going back = a reboot)")
     timesync_hz: float | None = param(None, min=0.0, max=50.0, unit="Hz",
@@ -155,6 +159,11 @@ class AutopilotConfig:
     min_rate_fraction: float = param(0.7, min=0.0, max=1.0,
                                      doc="a measured rate below this fraction of the "
                                          "requested one is reported")
+    boot_grace_s: float = param(10.0, min=0.0, max=300.0, unit="s",
+                                doc="rates are not judged over a window that begins before the "
+                                    "autopilot has been up this long (SYSTEM_TIME time_boot_ms): "
+                                    "it streams irregularly while it boots (ArduCopter SITL: "
+                                    "HIGHRES_IMU 64 of 200 Hz in its first 2 s)")
     min_imu_rate_hz: float = param(50.0, min=0.0, max=1000.0, unit="Hz",
                                    doc="an IMU stream slower than this is too slow for "
                                        "navigation (reported as an error)")
@@ -233,6 +242,8 @@ def stream_plan(ap: AutopilotConfig, fc_kinds, imu_rate_hz: float,
                "warning"),
               ("ATTITUDE", rate(s.attitude_hz, "attitude", DEFAULT_ATTITUDE_RATE_HZ), 0.0,
                "notice"),
+              ("SCALED_PRESSURE", rate(s.scaled_pressure_hz, "baro", DEFAULT_BARO_RATE_HZ), 0.0,
+               "warning"),
               ("SYSTEM_TIME", s.system_time_hz, 0.0, "notice"),
               ("TIMESYNC", s.timesync_hz if s.timesync_hz is not None else
                (1.0 if timesync and PROFILES[ap.profile].timesync_stream else 0.0), 0.0,
@@ -343,7 +354,9 @@ class AutopilotLink:
         self.autopilot_type: int | None = None
         self.connected = False
         self.last_heartbeat_s = -math.inf
-        self._boot_s: float | None = None
+        self._boot_s: float | None = None            # its latest time_boot_ms (s) ...
+        self._boot_heard_s = math.nan                # ... received then (monotonic s)
+        self._first_heard_s = math.nan               # its first HEARTBEAT (monotonic s)
         self._reboot_s = -math.inf
         self._queue: deque[_Command] = deque()
         self.received: dict[str, int] = {}          # messages from the autopilot, by name
@@ -398,6 +411,8 @@ class AutopilotLink:
         c.heartbeats += 1
         gap = t_s - self.last_heartbeat_s
         self.last_heartbeat_s = t_s
+        if not math.isfinite(self._first_heard_s):
+            self._first_heard_s = t_s
         if self.target is None:
             self.target = (msg.get_srcSystem(), msg.get_srcComponent())
             self.autopilot_type = msg.autopilot
@@ -415,6 +430,7 @@ class AutopilotLink:
     def _system_time(self, msg, t_s: float) -> None:
         boot_s = msg.time_boot_ms * 1e-3
         last, self._boot_s = self._boot_s, boot_s
+        self._boot_heard_s = t_s
         if last is not None and boot_s < last - self.cfg.reboot_time_back_s:
             self._reboot(t_s, f"boot time went back {last:.1f} -> {boot_s:.1f} s")
 
@@ -640,6 +656,11 @@ class AutopilotLink:
         t0, _ = snaps[0]
         if t_s - t0 < window:
             return
+        if self._boot_s is not None and self._boot_s - (self._boot_heard_s - t0) < self.cfg.boot_grace_s:
+            return                         # the window began while the autopilot booted
+        if self._boot_s is None and not t0 - self._first_heard_s >= self.cfg.boot_grace_s:
+            return                         # its uptime not known yet (no SYSTEM_TIME): as
+                                           # long after it was first heard
         span = t_s - t0
         for st in self.streams:
             if st.state not in ("accepted", "no_ack") or not t0 >= st.settled_s:

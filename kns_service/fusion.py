@@ -10,11 +10,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from drivers.samples import AttitudeReference, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, BaroPressure, DopplerVelocity, GnssFix, ImuSample, RadarAltitude
 
+from .aiding.baro import BaroControl
 from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
+from .aiding.heading import HeadingControl
+from .aiding.zupt import ZuptControl
 from .aiding.rvs_control import RvsControl
 from .aiding.spoofing import SpoofMonitor, independent_aid
 from .aiding.terrain import FlatTerrain, GridTerrain
@@ -191,11 +194,16 @@ class FusionCore:
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
+                         "heading": 0, "heading_fused": 0, "baro": 0, "baro_fused": 0,
+                         "zupt": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0,
                          "spoofing_detections": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
+        self.heading: HeadingControl | None = None
+        self.baro: BaroControl | None = None
+        self.zupt: ZuptControl | None = None
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -226,10 +234,30 @@ class FusionCore:
             elif isinstance(sample, AttitudeReference):
                 if sample.valid:
                     self._reference = (t_valid_s, sample)
+                    self._push_heading(sample, t_valid_s)
+            elif isinstance(sample, BaroPressure):
+                self._push_baro(sample, t_valid_s)
             if self.filter is not None:
                 self._note_consistency()
         if self.t_s is not None:
             self.modes.tick(self.t_s)
+
+    def _push_heading(self, r: AttitudeReference, t_s: float) -> None:
+        """The autopilot's yaw as a heading measurement (aiding.heading), once the INS
+        heading is initialised."""
+        if self.heading is None or self.filter is None or self.gnss.heading_pending[0]:
+            return
+        self.counters["heading"] += 1
+        if self.heading.push(self.filter, t_s, r.roll_rad, r.pitch_rad, r.yaw_rad):
+            self.counters["heading_fused"] += 1
+
+    def _push_baro(self, s: BaroPressure, t_s: float) -> None:
+        """A barometric pressure (aiding.baro), once aligned."""
+        self.counters["baro"] += 1
+        if self.baro is None or self.filter is None or not s.valid:
+            return
+        if self.baro.push(self.filter, t_s, s.source, s.pressure_pa):
+            self.counters["baro_fused"] += 1
 
     def _increments(self, s: ImuSample):
         """(dtheta_b rad, dv_b m/s, dt s) over the sample's own interval, or None (the first
@@ -319,6 +347,10 @@ class FusionCore:
                 and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
             self.counters["drag"] += 1
             self._note_consistency()
+        if self.zupt is not None and self.zupt.push(
+                self.filter, dth, dv, dt,
+                height_aided=self.modes.mode == "gnss" or self.baro is not None):
+            self.counters["zupt"] += 1
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
@@ -409,6 +441,12 @@ class FusionCore:
         self.spoof = SpoofMonitor(fcfg.spoofing, 1)
         self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown, monitor=self.spoof)
         self.rvs = RvsControl(fcfg, 1, self.terrain, monitor=self.spoof)
+        if "baro_bias" in self.filter.layout and "dr" in self.filter.layout:
+            self.baro = BaroControl(fcfg.baro)
+        if fcfg.zupt.enabled and "dv" in self.filter.layout:
+            self.zupt = ZuptControl(fcfg.zupt, h)
+        if fcfg.heading.enabled and "psi" in self.filter.layout:
+            self.heading = HeadingControl(fcfg.heading)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
             self.modes.inertial_aid = "rotor-drag aided while airborne"

@@ -313,3 +313,63 @@ def test_datagram_codec_keeps_a_bad_frame_inside_its_datagram():
     assert [type(x) for x in out] == [TimeSync]
     assert codec.counters.get("fc", "bad_signature") == 1
     assert codec.counters.get("fc", "truncated") == 1
+
+
+def test_a_stream_joined_mid_frame_is_no_warning_later_garbage_is(caplog):
+    # GIVEN a UDP stream whose first datagram begins with the tail of a frame queued before
+    # the socket opened (ArduCopter SITL's --serial1 udpclient, issue 17)
+    tx = Sender()
+    codec = MavlinkCodec("fc", config=MavlinkConfig(datagrams=True))
+    tail = highres(tx)[-6:]
+    with caplog.at_level("INFO", logger="drivers.counters"):
+        out = codec.feed(tail + highres(tx, 1_005_000), 5.0)
+        # THEN its bytes are counted, said at info level, and the frame after them decoded
+        assert len(out) == 1 and codec.counters.get("fc", Reason.GARBAGE_BYTES) == 6
+        assert [r.levelname for r in caplog.records] == ["INFO"]
+        # WHEN bytes of no frame come once the stream is in step: a warning, as before
+        codec.feed(b"\x01\x02\x03" + highres(tx, 1_010_000), 5.01)
+    assert [r.levelname for r in caplog.records] == ["INFO", "WARNING"]
+    assert codec.counters.get("fc", Reason.GARBAGE_BYTES) == 9
+
+
+def test_many_bytes_of_no_frame_before_the_first_are_a_warning(caplog):
+    # GIVEN the wrong protocol on the port: more than a frame's worth of bytes, no frame
+    codec = MavlinkCodec("fc", config=MavlinkConfig(datagrams=True))
+    with caplog.at_level("INFO", logger="drivers.counters"):
+        for k in range(3):
+            codec.feed(b"$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47\r\n" * 2,
+                       5.0 + k)
+    assert "WARNING" in [r.levelname for r in caplog.records]
+
+
+def test_scaled_pressure_is_a_barometer_in_pa():
+    from drivers.samples import BaroPressure
+    tx = Sender()
+    out, codec = decode(tx.frame("scaled_pressure", 12_345, 945.25, 0.1, 2871))
+    assert len(out) == 1 and isinstance(out[0], BaroPressure)
+    b = out[0]
+    assert (b.source, b.t_device_s, b.pressure_pa, b.temperature_c) == (
+        "fc/SCALED_PRESSURE", 12.345, pytest.approx(94525.0), pytest.approx(28.71))
+    out, _ = decode(tx.frame("scaled_pressure", 1, float("nan"), 0.0, 2000))
+    assert out == []                                                   # non-finite: rejected
+
+
+def test_highres_imu_abs_pressure_is_a_barometer_at_most_at_10_hz():
+    from drivers.samples import BaroPressure
+    # GIVEN ArduPilot's HIGHRES_IMU at 200 Hz with abs_pressure and temperature (0x1FFF)
+    tx = Sender()
+    codec = MavlinkCodec("fc")
+    got = []
+    for k in range(100):                                          # 0.5 s
+        got += codec.feed(tx.frame("highres_imu", 1_000_000 + 5_000 * k, 0.1, -0.2, -9.8,
+                                   0.01, 0.02, -0.03, 0, 0, 0, 945.0 + 0.01 * k, 0, 600.0,
+                                   28.5, 0x1FFF, 0), 1.0 + 0.005 * k)
+    baro = [s for s in got if isinstance(s, BaroPressure)]
+    # THEN every IMU sample, and a barometer every 0.1 s of device time
+    assert sum(isinstance(s, ImuSample) for s in got) == 100
+    assert [round(b.t_device_s, 3) for b in baro] == [1.0, 1.1, 1.2, 1.3, 1.4]
+    assert baro[1].pressure_pa == pytest.approx(94520.0, abs=0.1)
+    assert baro[0].source == "fc/HIGHRES_IMU:0/baro" and baro[0].temperature_c == pytest.approx(28.5)
+    # AND without the abs_pressure bit (0x3F: acc and gyro only) no barometer
+    out, _ = decode(highres(tx))
+    assert not any(isinstance(s, BaroPressure) for s in out)
