@@ -16,11 +16,12 @@ from .aiding.gnss import GnssEpoch
 from .aiding.gnss_control import GnssControl
 from .aiding.rvs_control import RvsControl
 from .aiding.terrain import FlatTerrain, GridTerrain
+from .aiding.yaw_gsf import TiltFilter, YawGsf, YawGsfConfig, yaw_of, yaw_rotation
 from .configschema import param
 from .modes import ModeConfig, ModeController
 from .nav import calibration
 from .nav.alignment import gyrocompass, level
-from .nav.attitude import euler_to_quat, quat_to_euler
+from .nav.attitude import euler_to_quat, quat_mul, quat_normalize, quat_to_euler
 from .nav.earth import G0_MPS2
 from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
@@ -38,6 +39,10 @@ IMU_INTERVAL_TOLERANCE = 0.5    # periods: a timeline advance this far from the 
 INDEPENDENT_AIDS = ("doppler", "drag")
 INDEPENDENT_AID_MAX_AGE_S = 2.0
 INCONSISTENT_NOTICE_S = 10.0    # fusion s an update stays inconsistent before it is announced
+# this many divergence resets (GnssControl: GNSS rejected in a row with a good fix) within
+# this many fusion s: the position/velocity resets did not help, the attitude is wrong
+REALIGN_DIVERGENCES = 2
+REALIGN_DIVERGENCE_WINDOW_S = 30.0
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
 INCONSISTENCY_SCALES = {"radar_alt": ("v",), "gnss_pos": ("h", "v")}
@@ -49,8 +54,10 @@ class AlignmentConfig:
 
     static_s: float = param(30.0, min=1.0, max=600.0, unit="s",
                             doc="stationary levelling window")
-    heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss"),
-                                doc="gnss = in motion, from GNSS velocity at acquisition")
+    heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss", "autopilot"),
+                                doc="gnss = in motion, from GNSS velocity (the yaw "
+                                    "estimator); autopilot = the autopilot's yaw (ATTITUDE: "
+                                    "its compass) at the moment of alignment")
     heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg",
                                doc="initial heading when heading_source = config")
     heading_sigma_deg: float = param(3.0, min=0.01, max=180.0, unit="deg")
@@ -62,10 +69,13 @@ class AlignmentConfig:
                                        doc="stationarity: a fresh GNSS fix no faster than this")
     position: tuple[float, float, float] | None = param(
         None, doc="initial [lat_deg, lon_deg, h_m]; default: the first GNSS fix")
-    in_motion: str = param("autopilot", choices=("autopilot", "off"),
-                           doc="a vehicle already moving (e.g. the daemon restarted in "
-                               "flight) aligns at once from the autopilot's attitude "
-                               "(ATTITUDE) and a GNSS fix's position and velocity")
+    in_motion: str = param("autopilot", choices=("autopilot", "own", "off"),
+                           doc="a vehicle already moving: autopilot = aligns at once from "
+                               "the autopilot's attitude (ATTITUDE) and a GNSS fix (e.g. "
+                               "the daemon restarted in flight), without a fresh ATTITUDE "
+                               "as own; own = levelled in motion by the tilt filter, the "
+                               "heading per heading_source (the yaw estimator unless "
+                               "autopilot); off = waits for a stationary window")
     autopilot_tilt_sigma_deg: float = param(2.0, min=0.01, max=90.0, unit="deg",
                                             doc="1-sigma of the autopilot's roll and pitch")
     autopilot_heading_sigma_deg: float = param(5.0, min=0.01, max=180.0, unit="deg",
@@ -73,6 +83,7 @@ class AlignmentConfig:
     reference_max_age_s: float = param(0.5, min=0.0, max=10.0, unit="s",
                                        doc="in-motion alignment: the attitude and the fix "
                                            "at most this old (fusion s)")
+    gsf: YawGsfConfig = param(default_factory=YawGsfConfig)
 
 
 @dataclass(frozen=True)
@@ -187,7 +198,7 @@ class FusionCore:
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
-                         "time_uncertain": 0, "inconsistent_spells": 0}
+                         "time_uncertain": 0, "inconsistent_spells": 0, "realignments": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
@@ -206,6 +217,14 @@ class FusionCore:
         self._announced: set[str] = set()
         # (fusion time s, severity, text): what the daemon logs and announces
         self.notices: list[tuple[float, str, str]] = []
+        # the in-motion alignment (levelling and the yaw estimator), while it is needed
+        g = cfg.alignment.gsf
+        self._gsf: YawGsf | None = YawGsf(g, TiltFilter(g)) if cfg.alignment.in_motion != "off" else None
+        self._last_speed: tuple[float, float, float] | None = None   # fusion s, m/s, m/s^2
+        self._last_v: tuple[float, np.ndarray] | None = None   # fusion s, NED velocity m/s
+        self._divergences: list[float] = []       # fusion s of the recent divergence resets
+        # where each heading came from: {"t_s", "source", "yaw_deg", "sigma_deg"}
+        self.headings: list[dict] = []
 
     # --- the input gate -------------------------------------------------------------
     def push(self, sample, t_valid_s: float) -> None:
@@ -245,23 +264,26 @@ class FusionCore:
     def _imu_gap(self, gap_s: float) -> bool:
         """Count an IMU gap of ``gap_s`` s; whether it is to be bridged. A bridged gap adds
         to the covariance what holding the rates may have missed, and GNSS is re-acquired
-        (reset) at its next valid fix either way: the INS coasted unobserved."""
+        (reset) at its next valid fix: the INS coasted unobserved. A longer gap may have
+        hidden any rotation: the vehicle is aligned again (:meth:`_realign`)."""
         self.counters["imu_gap"] += 1
         if self.filter is None:
+            self._align = _AlignWindow(restarts=self._align.restarts + 1)
+            return False
+        if gap_s > self.cfg.imu_gap_bridge_s:
+            self._realign(self.t_s, f"IMU gap of {gap_s:.1f} s (bridged up to "
+                                    f"{self.cfg.imu_gap_bridge_s:g} s)")
             return False
         self.gnss.request_reacquire()
-        if gap_s <= self.cfg.imu_gap_bridge_s:
-            self.counters["imu_gap_bridged"] += 1
-            L = self.filter.layout
-            for block, sigma in (("psi", IMU_GAP_RATE_RADPS * gap_s),
-                                 ("dv", IMU_GAP_ACCEL_MPS2 * gap_s),
-                                 ("dv_h", IMU_GAP_ACCEL_MPS2 * gap_s),
-                                 ("dr", 0.5 * IMU_GAP_ACCEL_MPS2 * gap_s ** 2)):
-                if block in L:
-                    self.filter.inflate(block, sigma)
-            return True
-        self.filter.ins.reset_history()
-        return False
+        self.counters["imu_gap_bridged"] += 1
+        L = self.filter.layout
+        for block, sigma in (("psi", IMU_GAP_RATE_RADPS * gap_s),
+                             ("dv", IMU_GAP_ACCEL_MPS2 * gap_s),
+                             ("dv_h", IMU_GAP_ACCEL_MPS2 * gap_s),
+                             ("dr", 0.5 * IMU_GAP_ACCEL_MPS2 * gap_s ** 2)):
+            if block in L:
+                self.filter.inflate(block, sigma)
+        return True
 
     def time_uncertain(self, sigma_t_s: float) -> None:
         """The timeline may be off by ``sigma_t_s`` (s, 1 sigma; after a clock restart):
@@ -301,6 +323,8 @@ class FusionCore:
             dth, dv, dt = dth * (advance_s / dt), dv * (advance_s / dt), advance_s
         self.counters["imu"] += 1
         self._last_omega_b = dth / dt
+        if self._gsf is not None:
+            self._gsf.push_imu(dth, dv, dt, *self._speed_for_levelling(t_s))
         if self.filter is None:
             self._accumulate_alignment(dth, dv, dt, t_s)
             return
@@ -324,7 +348,7 @@ class FusionCore:
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
-            if a.in_motion == "autopilot":
+            if a.in_motion != "off":
                 self._align_in_motion(t_s)
             return
         w = self._align
@@ -332,63 +356,185 @@ class FusionCore:
         w.w_sum += dth
         w.t_sum += dt
         if w.t_sum >= a.static_s and self._position0 is not None:
-            self._start(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
+            self._start_levelled(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
+
+    def _fresh(self, item, t_s: float):
+        """The sample of a (fusion s, sample) pair at most ``reference_max_age_s`` old."""
+        if item is None or t_s - item[0] > self.cfg.alignment.reference_max_age_s:
+            return None
+        return item[1]
 
     def _align_in_motion(self, t_s: float) -> None:
-        """Align at once from the autopilot's attitude and a GNSS fix, both fresh: the
-        vehicle is moving (no stillness to level in)."""
-        ref, fix, a = self._reference, self._fix, self.cfg.alignment
-        if (ref is None or fix is None or t_s - ref[0] > a.reference_max_age_s
-                or t_s - fix[0] > a.reference_max_age_s):
-            return
-        r, f = ref[1], fix[1]
-        v = f.v_ned_mps
-        self._position0 = (f.lat_rad, f.lon_rad, f.h_m)
-        self._start(None, None, t_s, attitude=(r.roll_rad, r.pitch_rad, r.yaw_rad),
-                    v_n=(v[0], v[1], v[2] or 0.0))
-
-    def _start(self, f_b, w_b, t_s, attitude=None, v_n=(0.0, 0.0, 0.0)) -> None:
-        """Start the filter: levelled at rest from the mean specific force ``f_b`` and rate
-        ``w_b`` (body, m/s^2, rad/s), or in motion from the autopilot's ``attitude``
-        (roll, pitch, yaw rad) and the velocity ``v_n`` (NED, m/s) of a fix."""
+        """Align a moving vehicle (no stillness to level in), at a fresh GNSS fix: from the
+        autopilot's attitude (``in_motion = "autopilot"``, when fresh), else levelled by
+        the tilt filter with the autopilot's yaw (``heading_source = "autopilot"``, when
+        fresh) or the yaw estimator's once it has converged."""
         a = self.cfg.alignment
-        fcfg = self.cfg.filter
-        if attitude is not None:
-            roll, pitch, yaw = attitude
+        ref, fix = self._fresh(self._reference, t_s), self._fresh(self._fix, t_s)
+        if fix is None:
+            return
+        v = fix.v_ned_mps
+        v_n = (v[0], v[1], v[2] or 0.0)
+        if ref is not None and a.in_motion == "autopilot":
+            q = euler_to_quat(np.array([ref.roll_rad, ref.pitch_rad, ref.yaw_rad]))
             how = "in motion: the autopilot's attitude, a GNSS fix's position and velocity"
-            fcfg = replace(fcfg, initial=replace(
-                fcfg.initial, tilt_rad=np.radians(a.autopilot_tilt_sigma_deg),
-                heading_rad=np.radians(a.autopilot_heading_sigma_deg)))
+            self._start(q, t_s, v_n, np.radians(a.autopilot_tilt_sigma_deg),
+                        np.radians(a.autopilot_heading_sigma_deg), how, "autopilot")
+            return
+        g = self._gsf
+        if g is None or not g.tilt.levelled:
+            return
+        sigma_tilt = np.radians(a.gsf.tilt_sigma_deg)
+        if ref is not None and a.heading_source == "autopilot":
+            q = quat_normalize(quat_mul(yaw_rotation(ref.yaw_rad - yaw_of(g.tilt.q_nb)),
+                                        g.tilt.q_nb))
+            self._start(q, t_s, v_n, sigma_tilt, np.radians(a.autopilot_heading_sigma_deg),
+                        "in motion: levelled by the tilt filter, the autopilot's heading",
+                        "autopilot")
+        elif g.converged():
+            self._start(g.attitude(), t_s, v_n, sigma_tilt, g.yaw()[1],
+                        "in motion: levelled by the tilt filter, heading from the yaw "
+                        "estimator (GNSS velocity)", "yaw estimator")
+
+    def _start_levelled(self, f_b, w_b, t_s) -> None:
+        """Start at rest, levelled from the mean specific force ``f_b`` and rate ``w_b``
+        (body, m/s^2, rad/s) of the stationary window; the heading per heading_source
+        (the autopilot's yaw when fresh; else, like ``gnss``, left to the yaw estimator)."""
+        a = self.cfg.alignment
+        roll, pitch = level(f_b)
+        sigma, source = np.radians(a.heading_sigma_deg), a.heading_source
+        ref = self._fresh(self._reference, t_s)
+        if source == "gyrocompass":
+            yaw, sigma, how = float(gyrocompass(f_b, w_b)), None, "levelled, gyrocompass heading"
+        elif source == "config":
+            yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
+        elif source == "autopilot" and ref is not None:
+            yaw, sigma = ref.yaw_rad, np.radians(a.autopilot_heading_sigma_deg)
+            how = "levelled, the autopilot's heading"
         else:
-            roll, pitch = level(f_b)
-            if a.heading_source == "gyrocompass":
-                yaw, how = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading"
-            elif a.heading_source == "config":
-                yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
-            else:
-                yaw, how = 0.0, "levelled, heading from GNSS velocity in motion"
-            if a.heading_source != "gyrocompass":
-                sigma = np.pi if a.heading_source == "gnss" else np.radians(a.heading_sigma_deg)
-                fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
+            yaw, sigma, source = 0.0, np.pi, "gnss"
+            how = "levelled, heading from GNSS velocity in motion (the yaw estimator)"
+        q = euler_to_quat(np.array([roll, pitch, yaw]))
+        self._start(q, t_s, (0.0, 0.0, 0.0), None, sigma, how, source, f_b=f_b, w_b=w_b)
+
+    def _start(self, q_nb, t_s, v_n, sigma_tilt, sigma_heading, how: str, heading_source: str,
+               f_b=None, w_b=None) -> None:
+        """Start the filter at attitude ``q_nb`` and velocity ``v_n`` (NED, m/s), the
+        tilt and heading 1-sigma (rad; None: the configured prior, the gyrocompass's)
+        given; ``f_b``/``w_b``: the stationary window's means when levelled at rest.
+        ``heading_source`` ``gnss``: the heading is pending (the yaw estimator's)."""
+        fcfg = self.cfg.filter
+        init = fcfg.initial
+        if sigma_tilt is not None:
+            init = replace(init, tilt_rad=float(sigma_tilt))
+        if sigma_heading is not None:
+            init = replace(init, heading_rad=float(sigma_heading))
+        fcfg = replace(fcfg, initial=init)
         lat, lon, h = self._position0
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
-                        euler_to_quat(np.array([[roll, pitch, yaw]])))
+                        np.asarray(q_nb, float).reshape(1, 4))
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
         if self.prior:
             self.warm_started = calibration.apply(self.filter, self.prior)
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"
-            if "ba" in self.warm_started and attitude is None:   # level on the compensated
-                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])   # accelerometers
+            if "ba" in self.warm_started and f_b is not None:        # level on the
+                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])  # compensated
+                yaw = quat_to_euler(np.asarray(q_nb))[2]                 # accelerometers
                 self.filter.ins.state.q_nb = euler_to_quat(np.array([[roll, pitch, yaw]]))
-        if attitude is None:
+        if f_b is not None:
             self.filter.couple_tilt_to_accel_bias()
-        self.gnss = GnssControl(fcfg, 1, heading_unknown=attitude is None
-                                and a.heading_source == "gnss")
+        pending = heading_source == "gnss"
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=pending, heading_aligner="external")
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
+        if pending:
+            # the yaw estimator on from the levelled attitude and the window's gyro mean
+            g = self.cfg.alignment.gsf
+            self._gsf = YawGsf(g, TiltFilter(g, self.filter.ins.state.q_nb[0], w_b))
+        else:
+            self._gsf = None
+            self._heading_set(t_s, heading_source, sigma_heading)
         self.modes.aligned(t_s, how)
+
+    def _heading_set(self, t_s: float, source: str, sigma_rad) -> None:
+        """Record where the heading came from, when, its value and sigma (deg)."""
+        yaw = float(np.degrees(quat_to_euler(self.filter.ins.state.q_nb[0])[2]))
+        self.headings.append({"t_s": t_s, "source": source, "yaw_deg": yaw,
+                              "sigma_deg": None if sigma_rad is None
+                              else float(np.degrees(sigma_rad))})
+
+    def _heading_from_estimator(self, t_s: float) -> None:
+        """The yaw estimator converged while the levelled filter waits for its heading:
+        the solution is turned about the down axis to the estimate, the heading variance
+        set to the estimator's, and GNSS fused again after a reset to the next fix."""
+        f, g = self.filter, self._gsf
+        psi, sigma = g.yaw()
+        f.turn_heading(np.array([psi - yaw_of(f.ins.state.q_nb[0])]))
+        every = np.ones(1, bool)
+        if "psi" in f.layout:
+            f.reset_states("psi", 2, sigma, every)
+        if "tau_gnss" in f.layout:            # what it learnt with a wrong heading is not
+            tau_s, sigma_s = f.tau_gnss_prior  # to be trusted
+            f.est.tau_gnss_s[:] = tau_s
+            f.reset_states("tau_gnss", 0, sigma_s, every)
+        self.gnss.heading_aligned()
+        self._gsf = None
+        self._heading_set(t_s, "yaw estimator", sigma)
+        self.notices.append((t_s, "info", (
+            f"heading aligned in motion by the yaw estimator: {np.degrees(psi) % 360:.0f} "
+            f"deg, sigma {np.degrees(sigma):.1f} deg")))
+
+    def _realign(self, t_s: float, why: str) -> None:
+        """The attitude can no longer be trusted: the filter is dropped and the vehicle
+        aligned again by the same machinery as at the start (levelled at rest, or in
+        motion; the start's prior calibration, not what the filter learnt: whatever
+        upset the attitude may have upset its sensor estimates too); the discontinuity
+        is counted in ``reset_counter`` and announced."""
+        self.counters["realignments"] += 1
+        self.reset_counter += 1
+        self.filter = self.gnss = self.rvs = self.drag = None
+        self._align = _AlignWindow()
+        g = self.cfg.alignment.gsf
+        self._gsf = YawGsf(g, TiltFilter(g))
+        self._divergences.clear()
+        self._gnss_suspect = False
+        self._inconsistent_since.clear()
+        self._announced.clear()
+        self.modes.realigning(t_s, why)
+        self.notices.append((t_s, "warning", f"attitude re-initialised: {why}; aligning again"))
+
+    def _speed_for_levelling(self, t_s: float) -> tuple[float | None, float]:
+        """(GNSS speed m/s, its rate m/s^2) for the tilt filter's forward-motion model
+        while a fix is fresh; (None, 0) otherwise."""
+        last = self._last_speed
+        if last is None or t_s - last[0] > 2.0 * self.cfg.alignment.reference_max_age_s:
+            return None, 0.0
+        return last[1], last[2]
+
+    def _gsf_velocity(self, fix: GnssFix, t_s: float) -> None:
+        """A valid fix for the in-motion alignment: its speed for the tilt filter; its
+        horizontal velocity for the yaw estimator, with the receiver's sigma (or the
+        configured one) and what the velocity's latency hides at the current
+        acceleration; then the heading, once the estimator has converged, for a filter
+        that waits for it."""
+        v = np.array([fix.v_ned_mps[0], fix.v_ned_mps[1], fix.v_ned_mps[2] or 0.0])
+        speed = float(np.linalg.norm(v))
+        accel_h, dspeed = 0.0, 0.0
+        last = self._last_v
+        if last is not None and 0.0 < t_s - last[0] <= 1.0:
+            accel_h = float(np.hypot(*(v[:2] - last[1][:2]))) / (t_s - last[0])
+            dspeed = (speed - float(np.linalg.norm(last[1]))) / (t_s - last[0])
+        self._last_v = (t_s, v)
+        self._last_speed = (t_s, speed, dspeed)
+        if self._gsf is None:
+            return
+        fcfg = self.cfg.filter
+        sigma = fix.sigma_vel_mps if fix.sigma_vel_mps else fcfg.gnss_vel_sigma_mps
+        self._gsf.push_velocity(v[:2], float(np.hypot(sigma, accel_h * fcfg.gnss_vel_latency_s)))
+        if self.filter is not None and self.gnss.heading_pending[0] and self._gsf.converged():
+            self._heading_from_estimator(t_s)
 
     def _push_gnss(self, fix: GnssFix, t_s: float) -> None:
         self.counters["gnss"] += 1
@@ -398,6 +544,7 @@ class FusionCore:
             return
         if self._position0 is None:
             self._position0 = (fix.lat_rad, fix.lon_rad, fix.h_m)
+        self._gsf_velocity(fix, t_s)
         if self.filter is None:
             self.counters["gnss_before_align"] += 1
             self._fix = (t_s, fix)
@@ -421,6 +568,14 @@ class FusionCore:
             self.reset_counter += 1                  # position/velocity step: a discontinuity
             self._last_gnss_resets = resets
         if g.divergence_resets[0] != diverged:
+            self._divergences = [t for t in self._divergences
+                                 if t_s - t <= REALIGN_DIVERGENCE_WINDOW_S] + [t_s]
+            if len(self._divergences) >= REALIGN_DIVERGENCES:
+                self._realign(t_s, (
+                    f"attitude inconsistent: {len(self._divergences)} resets to GNSS within "
+                    f"{REALIGN_DIVERGENCE_WINDOW_S:g} s, each after {g.reacquire_after} good "
+                    f"fixes in a row outside the innovation gate"))
+                return
             self.notices.append((t_s, "warning", (
                 f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
                 f"innovation gate with a good fix, no independent aid; reset to GNSS")))

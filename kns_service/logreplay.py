@@ -27,12 +27,13 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from drivers.logs import LogData, ReferenceSeries
-from drivers.samples import GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, GnssFix, ImuSample, RadarAltitude
 
 from .configschema import build, load_toml, shipped_or_path
 from .fusion import IMU_GAP_PERIODS, FusionConfig, FusionCore, NavSolution
@@ -44,6 +45,7 @@ PROFILE_DIR = Path(__file__).resolve().parent.parent / "config" / "imu_profiles"
 DEFAULT_PROFILE = "consumer-mems"
 HEADING_CHOICES = ("autopilot", "config", "gnss", "gyrocompass")
 VEHICLE_CHOICES = ("auto", "multirotor", "other")
+TRACE_GAP_S = 3.0     # s: no KNS solution between trace samples further apart (re-alignment)
 
 
 # --- configuration -----------------------------------------------------------------------
@@ -127,21 +129,6 @@ def measured_rate_hz(times_s: np.ndarray) -> float:
     return float(1.0 / np.median(dt)) if len(dt) else float("nan")
 
 
-def _circular_mean_rad(a: np.ndarray) -> float:
-    return float(np.arctan2(np.mean(np.sin(a)), np.mean(np.cos(a))))
-
-
-def _alignment_time_estimate(log: LogData, static_s: float, options: ReplayOptions) -> float:
-    """When FusionCore will align, on the log's timeline: ``static_s`` after the start of
-    the replayed part, or at the first valid GNSS fix if that comes later (the core needs
-    an initial position)."""
-    t0 = log.span_s()[0]
-    start = t0 + (options.window_s[0] if options.window_s else 0.0)
-    gnss = [log.time_s(s) for s in log.samples if isinstance(s, GnssFix) and s.valid
-            and log.time_s(s) >= start and (options.gnss_source in (None, s.source))]
-    return max(start + static_s, gnss[0] if gnss else -np.inf)
-
-
 _IMU_RATE_RANGE_HZ = next((f.metadata["min"], f.metadata["max"])     # the schema's range
                           for f in fields(FusionConfig) if f.name == "imu_rate_hz")
 
@@ -150,8 +137,10 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
                    options: ReplayOptions) -> tuple[FusionConfig, dict]:
     """The FusionConfig the log is replayed with: ``imu_rate_hz`` set to the log's rate
     (within the schema's 10..2000 Hz) and the heading source per ``options.heading`` (for
-    ``autopilot``: the circular mean of the autopilot's yaw over the ``alignment.static_s``
-    before the expected alignment time); with a note of what was set."""
+    ``autopilot``: the autopilot's yaw at the moment the core aligns, from the log's
+    attitude records given to the core as :class:`AttitudeReference` samples, which it uses
+    as a compass only: its tilt is its own, also in motion); the tilt filter's
+    forward-motion model off for multirotors; with a note of what was set."""
     rate = (float(np.clip(imu_rate_hz, *_IMU_RATE_RANGE_HZ)) if np.isfinite(imu_rate_hz)
             else cfg.imu_rate_hz)
     note = {"imu_rate_hz": rate, "heading": options.heading}
@@ -159,16 +148,11 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     if options.heading == "autopilot":
         att = log.reference.get("autopilot_attitude")
         if att is None or len(att) == 0:
-            note["heading"] = "config (the log has no autopilot attitude)"
+            note["heading"] = "gnss (the log has no autopilot attitude)"
+            align = replace(align, heading_source="gnss")
         else:
-            t_ref = _alignment_time_estimate(log, align.static_s, options)
-            sel = (att.t_s >= t_ref - align.static_s) & (att.t_s <= t_ref)
-            near = min(int(np.searchsorted(att.t_s, t_ref)), len(att) - 1)
-            yaw = att["yaw_rad"][sel] if sel.any() else att["yaw_rad"][near:near + 1]
-            heading_deg = math.degrees(_circular_mean_rad(yaw))
-            align = replace(align, heading_source="config", heading_deg=heading_deg)
-            note["heading_deg"] = heading_deg
-            note["heading_from_s"] = t_ref - log.span_s()[0]
+            align = replace(align, heading_source="autopilot", in_motion=(
+                "own" if align.in_motion == "autopilot" else align.in_motion))
     elif options.heading in ("gnss", "gyrocompass"):
         align = replace(align, heading_source=options.heading)
     elif options.heading != "config":
@@ -176,13 +160,30 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     if options.vehicle not in VEHICLE_CHOICES:
         raise ValueError(f"vehicle {options.vehicle!r}: expected one of {VEHICLE_CHOICES}")
     fcfg = cfg.filter
+    vehicle = log.meta.get("vehicle") if options.vehicle == "auto" else options.vehicle
     drag = {"multirotor": True, "other": False}.get(
         options.vehicle, fcfg.drag.enabled or log.meta.get("vehicle") == "multirotor")
     drag = drag and fcfg.mode == "full"
-    note["vehicle"] = log.meta.get("vehicle") if options.vehicle == "auto" else options.vehicle
+    note["vehicle"] = vehicle
     note["rotor_drag"] = drag
+    if vehicle == "multirotor":            # a multirotor need not move along its nose
+        align = replace(align, gsf=replace(align.gsf, forward_motion=False))
     fcfg = replace(fcfg, drag=replace(fcfg.drag, enabled=drag))
     return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note
+
+
+def attitude_samples(log: LogData) -> list[tuple[float, AttitudeReference]]:
+    """``(t_s, sample)`` of the autopilot's attitude records (of the IMU frame), the
+    compass the core takes its heading from with ``--heading autopilot``."""
+    att = log.reference.get("autopilot_attitude")
+    if att is None:
+        return []
+    e = autopilot_euler_imu_frame(att)
+    src = f"log/{att.source}"
+    return [(float(t), AttitudeReference(t_device_s=float(t), t_rx_s=float(t), source=src,
+                                         roll_rad=float(r), pitch_rad=float(p),
+                                         yaw_rad=float(y)))
+            for t, (r, p, y) in zip(att.t_s, e) if np.isfinite([r, p, y]).all()]
 
 
 # --- the replay ---------------------------------------------------------------------------
@@ -331,11 +332,13 @@ def _pick(counts: dict[str, int], wanted: str | None, kind: str) -> str | None:
     return next(iter(counts), None)
 
 
-def input_stream(log: LogData, imu_src: str, gnss_src: str | None, gnss_delay_s: float):
+def input_stream(log: LogData, imu_src: str, gnss_src: str | None, gnss_delay_s: float,
+                 attitude: bool = False):
     """``(t_valid_s, sample)`` of the samples KNS is given, in valid-time order: the IMU
-    and GNSS sources chosen, and radar altitudes; a GNSS fix is valid ``gnss_delay_s``
-    before its log time (the receiver's fix-to-message delay)."""
-    items = []
+    and GNSS sources chosen, and radar altitudes (with ``attitude`` the autopilot's
+    attitude too); a GNSS fix is valid ``gnss_delay_s`` before its log time (the
+    receiver's fix-to-message delay)."""
+    items = attitude_samples(log) if attitude else []
     for s in log.samples:
         if isinstance(s, GnssFix):
             if s.source == gnss_src:
@@ -370,7 +373,8 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     dr: list[_DeadReckoning | None] = [None] * len(outages)
     trace = Trace()
     lo, hi = options.window_s or (-np.inf, np.inf)
-    for t, s in input_stream(log, imu_src, gnss_src, options.gnss_delay_s):
+    attitude = cfg.alignment.heading_source == "autopilot"
+    for t, s in input_stream(log, imu_src, gnss_src, options.gnss_delay_s, attitude):
         rel = t - t0
         if not lo <= rel <= hi:
             continue
@@ -402,15 +406,21 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
 
 
 # --- comparison ---------------------------------------------------------------------------
-def _interp(t_query, t, y):
-    """Linear interpolation of the rows of ``y`` at ``t_query``; NaN outside ``t``."""
+def _interp(t_query, t, y, max_gap_s: float = np.inf):
+    """Linear interpolation of the rows of ``y`` at ``t_query``; NaN outside ``t`` and
+    between samples more than ``max_gap_s`` apart (a gap is not bridged)."""
     y = np.asarray(y, float)
     if len(t) == 0:
         return np.full((len(t_query),) + y.shape[1:], np.nan)
     if y.ndim == 1:
-        return np.interp(t_query, t, y, left=np.nan, right=np.nan)
-    return np.stack([np.interp(t_query, t, y[:, k], left=np.nan, right=np.nan)
-                     for k in range(y.shape[1])], axis=-1)
+        out = np.interp(t_query, t, y, left=np.nan, right=np.nan)
+    else:
+        out = np.stack([np.interp(t_query, t, y[:, k], left=np.nan, right=np.nan)
+                        for k in range(y.shape[1])], axis=-1)
+    if np.isfinite(max_gap_s) and len(t) > 1:
+        j = np.clip(np.searchsorted(t, t_query), 1, len(t) - 1)
+        out[(t[j] - t[j - 1]) > max_gap_s] = np.nan
+    return out
 
 
 def _horizontal_m(lat_a, lon_a, lat_b, lon_b, h_b):
@@ -439,6 +449,7 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
     tt = trace.t_s
     if len(tt) == 0:
         return out
+    _interp_kns = partial(_interp, t=tt, max_gap_s=TRACE_GAP_S)   # no solution in a gap
     lat, lon, h = trace.lat_rad, trace.lon_rad, trace.h_m
     mode_gnss = np.array([m == "gnss" for m in trace.mode])
     first_gnss = tt[np.argmax(mode_gnss)] if mode_gnss.any() else np.inf
@@ -453,15 +464,15 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
     g = log.reference.get("gps")
     if g is not None and len(g):
         tg = g.t_s - t0 - options.gnss_delay_s          # GPS at its valid time
-        k_lat, k_lon, k_h = (_interp(tg, tt, a) for a in (lat, lon, h))
+        k_lat, k_lon, k_h = (_interp_kns(tg, y=a) for a in (lat, lon, h))
         d_ne = _horizontal_m(k_lat, k_lon, g["lat_rad"], g["lon_rad"], g["h_m"])
-        k_v = _interp(tg, tt, trace.v_n_mps)
+        k_v = _interp_kns(tg, y=trace.v_n_mps)
         g_v = np.stack([g["v_n_mps"], g["v_e_mps"], g["v_d_mps"]], axis=-1)
         in_outage = np.zeros(len(tg), bool)
         for o in options.outages:
             in_outage |= o.contains(tg)
         out["gps"] = {"t_s": tg, "d_ned_m": np.column_stack([d_ne, k_h - g["h_m"]]),
-                      "d_v_ned_mps": k_v - g_v, "sigma_ned_m": _interp(tg, tt, trace.sigma_ned_m),
+                      "d_v_ned_mps": k_v - g_v, "sigma_ned_m": _interp_kns(tg, y=trace.sigma_ned_m),
                       "in_outage": in_outage, "settled": settled(tg)}
         for res, base in zip(outages, dr):
             o = res.outage
@@ -494,7 +505,7 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         e_ap = autopilot_euler_imu_frame(att)
         e_k = trace.euler_rad.copy()
         e_k[:, 2] = np.unwrap(e_k[:, 2])
-        k_e = _interp(ta, tt, e_k)
+        k_e = _interp_kns(ta, y=e_k)
         d_e = k_e - e_ap
         d_e[:, 2] = wrap_pi(d_e[:, 2])
         # tilt: angle between the two estimates of the down direction in the body frame
@@ -506,14 +517,14 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         if vel is not None and len(vel):
             v_ap = np.stack([_interp(ta, vel.t_s - t0, vel[c])
                              for c in ("v_n_mps", "v_e_mps", "v_d_mps")], axis=-1)
-            d["d_v_ned_mps"] = _interp(ta, tt, trace.v_n_mps) - v_ap
+            d["d_v_ned_mps"] = _interp_kns(ta, y=trace.v_n_mps) - v_ap
         pos = log.reference.get("autopilot_position")
         if pos is not None and len(pos):
             p_lat = _interp(ta, pos.t_s - t0, pos["lat_rad"])
             p_lon = _interp(ta, pos.t_s - t0, pos["lon_rad"])
             p_h = _interp(ta, pos.t_s - t0, pos["h_m"])
-            d_ne = _horizontal_m(_interp(ta, tt, lat), _interp(ta, tt, lon), p_lat, p_lon, p_h)
-            d["d_ned_m"] = np.column_stack([d_ne, _interp(ta, tt, h) - p_h])
+            d_ne = _horizontal_m(_interp_kns(ta, y=lat), _interp_kns(ta, y=lon), p_lat, p_lon, p_h)
+            d["d_ned_m"] = np.column_stack([d_ne, _interp_kns(ta, y=h) - p_h])
         out["autopilot"] = d
     return out
 

@@ -1,6 +1,7 @@
 """Which aiding source is fused now: the mode machine, apart from the fusion math.
 
-Modes: ``align`` (waiting for a stationary levelling window or an initial position),
+Modes: ``align`` (waiting for a stationary levelling window, an in-motion alignment or
+an initial position; again after the attitude was lost),
 ``inertial`` (free inertial coasting, covariance growing honestly), ``gnss`` (SINS+GNSS,
 priority), ``rvs`` (SINS+RVS when GNSS is invalid or absent longer than its timeout).
 Every transition is recorded with its time and reason.
@@ -54,6 +55,10 @@ class ModeController:
 
     def aligned(self, t_s: float, how: str) -> None:
         self._set(t_s, "inertial", f"aligned ({how})")
+
+    def realigning(self, t_s: float, why: str) -> None:
+        """The attitude is lost: back to ``align`` until the vehicle is aligned again."""
+        self._set(t_s, "align", f"re-aligning: {why}")
 
     def gnss_fused(self, t_s: float) -> None:
         self.last_gnss_s = t_s

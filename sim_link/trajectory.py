@@ -4,7 +4,8 @@ the exact increments a perfect strapdown sensor block would output along it.
 The plan drives three channels, each a sum of quintic smooth-step ramps (continuous up to
 the second derivative): ground speed ``V``, turn rate ``r`` (heading ``psi`` is its exact
 integral) and flight-path angle ``gamma``. Attitude follows: yaw = psi, pitch = gamma +
-angle of attack, roll = atan(V r cos(gamma) / g0) (a coordinated turn). Velocity and its
+angle of attack, roll = atan(V r cos(gamma) / g0) (a coordinated turn); for a ground
+vehicle pitch = gamma and roll = 0. Velocity and its
 derivative are analytic; geodetic position is integrated by RK4 on a fine grid.
 Specific force and body rate come from the navigation equations read backwards:
 
@@ -136,6 +137,9 @@ class TrajectoryConfig:
         doc="lift-balance angle of attack: aoa scales with the load factor and as "
             "(V_ref^2 + c^2) / (V^2 + c^2), c = V_ref / 2; default: constant aoa")
     duration_s: float = param(600.0, min=1.0, unit="s", doc="padded with cruise")
+    ground: bool = param(False, doc="a ground vehicle: the body stays level in turns (no "
+                                    "bank: the turn is felt as lateral specific force), "
+                                    "pitch = the path's slope, no angle of attack")
     segment: tuple[Segment, ...] = param(default_factory=tuple)
     multirotor: MultirotorPlan | None = param(None)
 
@@ -155,7 +159,7 @@ class TrajectoryConfig:
                 yaw_rate_ramps=[(r.t0_s + delay, r.duration_s, r.d_rate_dps) for r in m.yaw])
         return Trajectory(self.segment, self.lat_deg, self.lon_deg, self.h_m,
                           self.heading_deg, self.speed_mps, self.aoa_deg, self.duration_s,
-                          self.aoa_ref_speed_mps)
+                          self.aoa_ref_speed_mps, self.ground)
 
 
 @dataclass(frozen=True)
@@ -183,7 +187,9 @@ class Trajectory:
 
     def __init__(self, segments, lat_deg: float, lon_deg: float, h_m: float,
                  heading_deg: float, speed_mps: float = 0.0, aoa_deg: float = 0.0,
-                 duration_s: float | None = None, aoa_ref_speed_mps: float | None = None):
+                 duration_s: float | None = None, aoa_ref_speed_mps: float | None = None,
+                 ground: bool = False):
+        self.ground = ground
         self.lat0_rad = np.radians(lat_deg)
         self.lon0_rad = np.radians(lon_deg)
         self.h0_m = float(h_m)
@@ -249,6 +255,9 @@ class Trajectory:
         du = (dV * r * cg + V * dr * cg - V * r * sg * dg) / G0_MPS2
         roll, droll = np.arctan(u), du / (1.0 + u * u)
         aoa, daoa = self._aoa(V, dV, g, dg, u, du)
+        if self.ground:                       # no bank, no angle of attack
+            roll, droll = np.zeros_like(V), np.zeros_like(V)
+            aoa, daoa = np.zeros_like(V), np.zeros_like(V)
         euler = np.stack([roll, g + aoa, psi], axis=-1)
         euler_rate = np.stack([droll, dg + daoa, r], axis=-1)
         return v_n, a_n, euler, euler_rate

@@ -9,14 +9,17 @@ Records used (field units as ArduPilot logs them):
 - ``GPS``/``GPS2`` (or ``I``): ``Lat``/``Lng`` deg, ``Alt`` m MSL, ``Spd`` m/s, ``GCrs`` deg,
   ``VZ`` m/s (down positive), ``Status`` (= MAVLink GPS_FIX_TYPE), ``NSats``, ``HDop`` ->
   :class:`GnssFix`, source ``df/GPS:<instance>``. Accuracy from the matching ``GPA`` record
-  (``HAcc``, ``VAcc``, ``SAcc``) when logged, else ``HDop * uere_m / sqrt(2)`` per axis.
+  (``HAcc``, ``VAcc``, ``SAcc``) when logged (the receiver's own accuracy estimate); without
+  GPA none, unless asked for one from ``HDop * uere_m / sqrt(2)`` per axis (a guess from
+  the geometry, not the receiver's estimate: the fusion core would take it as one).
 - ``RFND``: ``Dist`` (or ``Dist1``) m, ``Orient`` (25 = down), ``Stat`` (4 = good) ->
   :class:`RadarAltitude`.
 - The autopilot's solution: ``ATT`` (Roll, Pitch, Yaw deg) -> ``autopilot_attitude``;
   ``XKF1``/``NKF1``/``EKF1`` (VN, VE, VD m/s; core ``C`` = 0 when logged) ->
   ``autopilot_velocity``; ``POS`` (Lat, Lng deg, Alt m MSL) -> ``autopilot_position``.
-  Without any EKF record ATT is the DCM's, which reports the vehicle body frame turned
-  from the IMU frame by AHRS_TRIM_X/Y/Z; the series says so in its ``attrs``.
+  Without any EKF record, or with ``AHRS_EKF_USE = 0`` (the EKF ran beside the DCM,
+  which the autopilot flew on), ATT is the DCM's, which reports the vehicle body frame
+  turned from the IMU frame by AHRS_TRIM_X/Y/Z; the series says so in its ``attrs``.
 
 Record time: ``TimeUS`` (us) or ``TimeMS`` (ms) of the boot clock; old GPS records (whose
 ``TimeMS`` is GPS time of week) carry the boot time in ``T`` (ms).
@@ -72,7 +75,7 @@ def _instance(m, base: str) -> int:
 class _DataflashDecoder:
     """Maps DataFlash records to samples and reference rows (one pass, then ``finish``)."""
 
-    def __init__(self, geoid_undulation_m: float, uere_m: float, limits: Limits,
+    def __init__(self, geoid_undulation_m: float, uere_m: float | None, limits: Limits,
                  counters: Counters):
         self.geoid_undulation_m = geoid_undulation_m
         self.uere_m = uere_m
@@ -138,8 +141,8 @@ class _DataflashDecoder:
         h_msl = float(m.Alt)
         hacc, vacc, sacc = self.gpa.get((instance, t), (None, None, None))
         hdop = _field(m, "HDop")
-        sigma_h = (float(hacc) if hacc else
-                   float(hdop) * self.uere_m / math.sqrt(2.0) if hdop and hdop < _HDOP_UNKNOWN else None)
+        sigma_h = (float(hacc) if hacc else float(hdop) * self.uere_m / math.sqrt(2.0)
+                   if self.uere_m is not None and hdop and hdop < _HDOP_UNKNOWN else None)
         fix = GnssFix(
             t_device_s=t, t_rx_s=t, source=f"{SOURCE}/GPS:{instance}", valid=status >= _GPS_3D_FIX,
             lat_rad=math.radians(float(m.Lat)), lon_rad=math.radians(float(m.Lng)),
@@ -176,7 +179,9 @@ class _DataflashDecoder:
             reference["gps"] = g
         ekf = next((k for k in _EKF_TYPES if self.ekf_rows[k]), None)
         att_attrs = {"frame": "imu"}
-        if ekf is None:
+        # ATT is the DCM's (of the vehicle frame) without an EKF, and with one that the
+        # autopilot does not fly on (AHRS_EKF_USE = 0, ArduPilot 3.1-3.3)
+        if ekf is None or self.params.get("AHRS_EKF_USE", 1.0) == 0.0:
             att_attrs = {"frame": "vehicle", "trim_rad": tuple(
                 self.params.get(f"AHRS_TRIM_{a}", 0.0) for a in "XYZ")}
         series = [
@@ -190,7 +195,7 @@ class _DataflashDecoder:
                                             "ArduSub"))), None)
         meta = {"format": "dataflash", "firmware": firmware, "params": self.params,
                 "vehicle": _vehicle(firmware),
-                "autopilot_estimator": ekf or "DCM",
+                "autopilot_estimator": ("DCM" if att_attrs["frame"] == "vehicle" else ekf),
                 "gnss_antenna_b_m": tuple(self.params.get(f"GPS_POS1_{a}",
                                                           self.params.get(f"GPS_POS_{a}", 0.0))
                                           for a in "XYZ")}
@@ -206,13 +211,13 @@ def _vehicle(firmware: str | None) -> str | None:
     return "fixed_wing" if firmware.startswith("ArduPlane") else "other"
 
 
-def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float = 3.0,
+def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float | None = None,
                    limits: Limits = Limits(), counters: Counters | None = None) -> LogData:
     """Decode an ArduPilot DataFlash ``.bin`` log.
 
     ``geoid_undulation_m``: added to the logged MSL heights (GPS, POS) to give ellipsoidal
     heights; ``uere_m``: 1-sigma user-equivalent range error (m) for a horizontal sigma from
-    HDOP when the log has no GPA accuracy; ``limits``: plausibility limits of the samples.
+    HDOP when the log has no GPA accuracy (default None: no sigma); ``limits``: plausibility limits of the samples.
     Bytes skipped between records (corruption) count as ``garbage_bytes`` of source
     ``df``; a record cut short at the end as ``truncated``."""
     p = Path(path)

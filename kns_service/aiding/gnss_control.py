@@ -6,7 +6,8 @@ import numpy as np
 
 from ..nav.alignment import heading_from_velocity
 from ..nav.attitude import quat_mul, quat_normalize, rotvec_to_quat, wrap_pi
-from .gnss import GnssEpoch, position_measurement, velocity_measurement
+from .gnss import (GnssEpoch, position_measurement, position_white_sigma_m,
+                   velocity_measurement, velocity_white_sigma_mps)
 
 HEADING_ALIGN_MIN_SPEED_MPS = 5.0
 HEADING_PENDING_MAX_FUSE_SPEED_MPS = 0.2
@@ -37,11 +38,17 @@ class GnssControl:
     diverged: the reset is counted in ``divergence_resets``."""
 
     def __init__(self, cfg, batch: int, reacquire_after: int = 10,
-                 heading_unknown: bool = False):
+                 heading_unknown: bool = False, heading_aligner: str = "velocity"):
+        """``heading_unknown``: the INS starts without a heading. ``heading_aligner``:
+        ``"velocity"`` = aligned here from GNSS velocity against the INS velocity (when
+        ``cfg.gnss_heading_alignment``); ``"external"`` = by the caller (the yaw estimator
+        of :mod:`.yaw_gsf`), who says so with :meth:`heading_aligned`."""
         self.cfg = cfg
         self.acquired = np.zeros(batch, bool)
-        # heading still to be aligned from GNSS velocity (the vehicle was too slow)
-        self.heading_pending = np.full(batch, heading_unknown and cfg.gnss_heading_alignment)
+        self.aligns_heading = heading_aligner == "velocity" and cfg.gnss_heading_alignment
+        # heading still to be aligned (the vehicle was too slow, or the aligner not sure)
+        self.heading_pending = np.full(batch, heading_unknown and (
+            self.aligns_heading or heading_aligner == "external"))
         self.consecutive_rejections = np.zeros(batch, int)
         self.resets = np.zeros(batch, int)
         self.reacquire_after = reacquire_after
@@ -51,6 +58,14 @@ class GnssControl:
         self.divergence_resets = np.zeros(batch, int)
         self.trust_epochs = 2 * reacquire_after
         self.fused_since_reset = np.zeros(batch, int)   # epochs fused inside the gate
+
+    def heading_aligned(self, mask=True) -> None:
+        """The caller aligned the heading (``heading_aligner="external"``): GNSS is fused
+        again after a reset of position and velocity to the next valid fix (the INS
+        velocity was integrated with the wrong heading meanwhile)."""
+        m = np.broadcast_to(mask, self.heading_pending.shape)
+        self.heading_pending &= ~m
+        self.forced |= m & self.acquired
 
     def request_reacquire(self, mask=True) -> None:
         """Re-acquire (reset to) the next valid fix whatever the other aids say: the caller
@@ -78,7 +93,7 @@ class GnssControl:
         if self.heading_pending.any():
             v_ins = filt.history_at(np.full(filt.B, ep.t_s) - filt.est.tau_gnss_s)[0]
             speed_ins = np.hypot(v_ins[:, 0], v_ins[:, 1])
-        late_heading = (valid & self.acquired & ~again & self.heading_pending
+        late_heading = (valid & self.acquired & ~again & self.heading_pending & self.aligns_heading
                         & (np.minimum(speed_gnss, speed_ins) >= HEADING_ALIGN_MIN_SPEED_MPS))
         # with the heading unknown the INS velocity has no direction: fuse only at rest
         speed = np.maximum(speed_gnss, speed_ins)
@@ -96,8 +111,7 @@ class GnssControl:
         cfg, L = self.cfg, filt.layout
         rejected = np.zeros_like(mask)
         if cfg.gnss_use_position and "dr" in L:
-            z, H, R = position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m,
-                                           "gnss_pb" not in L)
+            z, H, R = position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m)
             rejected |= filt.apply_update("gnss_pos", z, H, R, mask=mask).rejected_gate
         z, H, R = velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
                                        cfg.gnss_use_vertical_velocity)
@@ -118,7 +132,7 @@ class GnssControl:
         # after a gap keeps the heading the filter has
         first = mask & (~self.acquired | self.heading_pending)
         aligned = (first & np.isfinite(psi_gnss) & np.isfinite(psi_ins)
-                   & cfg.gnss_heading_alignment)
+                   & self.aligns_heading)
         d_psi = np.where(aligned, wrap_pi(psi_ins - psi_gnss), 0.0)
         s = filt.ins.state
         rot = np.zeros((filt.B, 3))
@@ -140,13 +154,10 @@ class GnssControl:
         a_n = np.stack([c * a_n[:, 0] - sn * a_n[:, 1], sn * a_n[:, 0] + c * a_n[:, 1],
                         a_n[:, 2]], axis=-1)
         v_now = ep.v_n_mps + a_n * filt.est.tau_gnss_s[:, None]   # latency-compensated
-        if "gnss_pb" in L:
-            sigma_pos = np.full(3, cfg.gnss_pos_white_sigma_m)
-        else:
-            sv = ep.sigma_v_m if ep.sigma_v_m is not None else 2.0 * ep.sigma_h_m
-            sigma_pos = np.stack([ep.sigma_h_m, ep.sigma_h_m, sv], -1)
+        sigma_pos = position_white_sigma_m(filt, L, ep, cfg.gnss_pos_white_sigma_m)
         # the fix's velocity is tau late: the compensation a_n tau is as good as tau is known
-        sigma_vel = np.full((filt.B, 3), RESET_VEL_SIGMA_MPS)
+        sigma_vel = np.repeat(velocity_white_sigma_mps(filt, L, ep, RESET_VEL_SIGMA_MPS)[:, None],
+                              3, axis=1)
         if "tau_gnss" in L:
             i = L["tau_gnss"].start
             sigma_tau = np.sqrt(np.maximum(filt.P[:, i, i], 0.0))

@@ -423,6 +423,27 @@ class NavFilter:
         idx = np.arange(sl.start, sl.stop)
         self.P[:, idx, idx] += np.broadcast_to(np.asarray(sigma, float) ** 2, idx.shape)
 
+    def turn_heading(self, d_psi_rad) -> None:
+        """Turn the solution by ``d_psi_rad`` (B,) about the navigation frame's down axis
+        (a heading aligned from outside the filter): the attitude, the velocity and the
+        history of velocity, specific force and attitude (the INS integrated them with the
+        heading that was wrong by as much)."""
+        d = np.asarray(d_psi_rad, float)
+        dq = np.zeros((self.B, 4))
+        dq[:, 0], dq[:, 3] = np.cos(0.5 * d), np.sin(0.5 * d)
+        c, sn = np.cos(d), np.sin(d)
+
+        def turn(v):                                   # (..., B, 3) about down
+            out = v.copy()
+            out[..., 0] = c * v[..., 0] - sn * v[..., 1]
+            out[..., 1] = sn * v[..., 0] + c * v[..., 1]
+            return out
+        s = self.ins.state
+        s.q_nb = quat_normalize(quat_mul(dq, s.q_nb))
+        s.v_n_mps = turn(s.v_n_mps)
+        self._hist_v, self._hist_f = turn(self._hist_v), turn(self._hist_f)
+        self._hist_q = quat_normalize(quat_mul(dq[None], self._hist_q))
+
     def couple_tilt_to_accel_bias(self) -> None:
         """After levelling at rest: the tilt error is the accelerometer bias's image,
         [f_n x] psi + C_nb ba = 0 horizontally with f_n = (0, 0, -g), so psi_N = (C_nb ba)_E

@@ -2,7 +2,8 @@
 
 Position error (NED, m) = systematic part (constant per realization; 2 sigma = 2 m per
 horizontal axis, 12 m vertical) + random part, the output of a critically damped
-second-order shaping filter (2 sigma = 1 m per axis, time constant tau = 30 s):
+second-order shaping filter (2 sigma = 1 m per axis, time constant tau = 30 s), and
+optionally a white (fix-to-fix) part (none in the paper's receiver):
 
     x'' + 2 beta x' + beta^2 x = sqrt(q) w,   beta = 1 / tau,   q = 4 beta^3 sigma^2,
 
@@ -34,6 +35,7 @@ class GnssErrorConfig:
     pos_sys_v_2sigma_m: float = 12.0         # systematic height error, 2 sigma
     pos_rand_2sigma_m: float = 1.0           # shaping-filter position error, per axis, 2 sigma
     pos_rand_tau_s: float = 30.0             # shaping-filter time constant 1 / beta, s
+    pos_white_2sigma_m: float = 0.0          # white (fix-to-fix) position error, per axis, 2 sigma
     vel_sys_2sigma_mps: float = 0.05         # systematic velocity error, per axis, 2 sigma
     vel_white_2sigma_mps: float = 0.03       # white velocity error, per axis, 2 sigma
     vel_latency_s: float = 1.1               # velocity is the truth this long before the epoch
@@ -45,7 +47,7 @@ class GnssErrorConfig:
 
     def __post_init__(self):
         check_non_negative(self, ["pos_sys_h_2sigma_m", "pos_sys_v_2sigma_m",
-                                  "pos_rand_2sigma_m", "vel_sys_2sigma_mps",
+                                  "pos_rand_2sigma_m", "pos_white_2sigma_m", "vel_sys_2sigma_mps",
                                   "vel_white_2sigma_mps", "vel_latency_s", "pos_latency_s",
                                   "sigma_report_variation", "time_to_first_fix_s",
                                   "dropout_prob"])
@@ -148,6 +150,8 @@ class GnssErrorModel:
             self._t_last_s = float(t[i])
             rand[i] = self._x[..., 0]
         pos_err = self.pos_sys_ned_m + rand
+        if cfg.pos_white_2sigma_m > 0.0:     # drawn only when there is one: other streams unchanged
+            pos_err = pos_err + cfg.pos_white_2sigma_m / 2.0 * self._rng.standard_normal((j, b, 3))
 
         st_p = traj.state_at(t - cfg.pos_latency_s)
         r_n, r_e = earth.radii_m(st_p.lat_rad)
@@ -162,7 +166,7 @@ class GnssErrorModel:
         v_n = st_v.v_n_mps[:, None, :] + vel_err
 
         sys_h, _, sys_v = cfg.sigma_pos_sys_ned_m
-        sr = cfg.sigma_pos_rand_m
+        sr = np.hypot(cfg.sigma_pos_rand_m, cfg.pos_white_2sigma_m / 2.0)
         scatter = np.exp(cfg.sigma_report_variation * self._rng.standard_normal((j, b)))
         sigma_h = np.hypot(sys_h, sr) * scatter
         sigma_v = np.hypot(sys_v, sr) * scatter

@@ -106,14 +106,14 @@ def test_gnss_H_matches_finite_differences(paper_gnss_trajectory):
     L = f0.layout
     epoch = GnssEpoch(f0.t_s, truth.lat_rad, truth.lon_rad, truth.h_m,
                       paper_gnss_trajectory.state_at(f0.t_s - 1.1).v_n_mps, np.array([True]))
-    zp0, Hp, _ = position_measurement(f0, L, epoch, 0.2, False)
+    zp0, Hp, _ = position_measurement(f0, L, epoch, 0.2)
     zv0, Hv, _ = velocity_measurement(f0, L, epoch, 0.02, True)
     for block, eps in (("dr", 3.0), ("dv", 0.05), ("tau_gnss", 0.02)):
         for i in range(L[block].stop - L[block].start):
             f, _ = _filter_with_history(paper_gnss_trajectory)
             f.x[:, L[block].start + i] = -eps    # feedback subtracts: the error becomes +eps
             f.feedback()
-            zp, _, _ = position_measurement(f, L, epoch, 0.2, False)
+            zp, _, _ = position_measurement(f, L, epoch, 0.2)
             zv, _, _ = velocity_measurement(f, L, epoch, 0.02, True)
             j = L[block].start + i
             assert np.allclose((zp - zp0)[0] / eps, Hp[0, :, j], atol=2e-3), (block, i)

@@ -91,8 +91,10 @@ def test_reader_313_old_formats(log313):
     t_imu = [s.t_device_s for s in log313.samples if isinstance(s, ImuSample)]
     assert min(t_imu) <= fixes[0].t_device_s <= max(t_imu)
     assert fixes[0].t_device_s == pytest.approx(313.001)
-    # no GPA: the horizontal sigma from HDOP * UERE / sqrt(2)
-    assert fixes[0].sigma_h_m == pytest.approx(1.68 * 3.0 / math.sqrt(2.0))
+    # no GPA: no accuracy of the receiver's (HDOP * UERE / sqrt(2) only when asked for)
+    assert fixes[0].sigma_h_m is None
+    guessed = [s for s in read_log(LOG_313, uere_m=3.0).samples if isinstance(s, GnssFix)]
+    assert guessed[0].sigma_h_m == pytest.approx(1.68 * 3.0 / math.sqrt(2.0))
     att = log313.reference["autopilot_attitude"]
     assert att.attrs["frame"] == "vehicle"                   # DCM: AHRS_TRIM applied
     assert att.attrs["trim_rad"][1] == pytest.approx(0.0195255, abs=1e-6)
