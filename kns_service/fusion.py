@@ -57,7 +57,9 @@ class AlignmentConfig:
     heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss", "autopilot"),
                                 doc="gnss = in motion, from GNSS velocity (the yaw "
                                     "estimator); autopilot = the autopilot's yaw (ATTITUDE: "
-                                    "its compass) at the moment of alignment")
+                                    "its compass) at the moment of alignment, with "
+                                    "autopilot_heading_sigma_deg (from GNSS velocity in "
+                                    "motion when there is none)")
     heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg",
                                doc="initial heading when heading_source = config")
     heading_sigma_deg: float = param(3.0, min=0.01, max=180.0, unit="deg")
@@ -228,7 +230,9 @@ class FusionCore:
 
     # --- the input gate -------------------------------------------------------------
     def push(self, sample, t_valid_s: float) -> None:
-        """One sample at its valid time on the fusion timeline (non-decreasing)."""
+        """One sample at its valid time on the fusion timeline: IMU samples in increasing
+        time, an aiding sample possibly behind the last IMU sample (a late arrival: its
+        measurement model reads the INS history at its time)."""
         if isinstance(sample, ImuSample):
             self._push_imu(sample, t_valid_s)
         else:
@@ -348,7 +352,7 @@ class FusionCore:
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
-            if a.in_motion != "off":
+            if a.in_motion != "off" and gnss_moving:       # not on IMU noise alone
                 self._align_in_motion(t_s)
             return
         w = self._align
@@ -373,6 +377,7 @@ class FusionCore:
         ref, fix = self._fresh(self._reference, t_s), self._fresh(self._fix, t_s)
         if fix is None:
             return
+        self._position0 = (fix.lat_rad, fix.lon_rad, fix.h_m)    # where it is now
         v = fix.v_ned_mps
         v_n = (v[0], v[1], v[2] or 0.0)
         if ref is not None and a.in_motion == "autopilot":
@@ -410,7 +415,7 @@ class FusionCore:
             yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
         elif source == "autopilot" and ref is not None:
             yaw, sigma = ref.yaw_rad, np.radians(a.autopilot_heading_sigma_deg)
-            how = "levelled, the autopilot's heading"
+            how = f"levelled, the autopilot's heading {np.degrees(yaw) % 360.0:.1f} deg"
         else:
             yaw, sigma, source = 0.0, np.pi, "gnss"
             how = "levelled, heading from GNSS velocity in motion (the yaw estimator)"
