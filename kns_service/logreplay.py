@@ -247,6 +247,7 @@ class OutageResult:
     kns_max_h_m: float = float("nan")
     dr_max_h_m: float = float("nan")
     start_error_h_m: float = float("nan")
+    kns_sigma_h_m: float = float("nan")
     started: bool = False
     curve: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
@@ -256,7 +257,10 @@ class OutageResult:
                 "started": self.started, "t_eval_s": self.t_eval_s,
                 "kns_drift_h_m": self.kns_drift_h_m, "dr_drift_h_m": self.dr_drift_h_m,
                 "kns_max_h_m": self.kns_max_h_m, "dr_max_h_m": self.dr_max_h_m,
-                "start_error_h_m": self.start_error_h_m, "dr_over_kns": ratio}
+                "start_error_h_m": self.start_error_h_m, "dr_over_kns": ratio,
+                "kns_sigma_h_m": self.kns_sigma_h_m,
+                "kns_error_over_sigma": self.kns_drift_h_m / self.kns_sigma_h_m
+                if self.kns_sigma_h_m > 0 else float("nan")}
 
 
 class _DeadReckoning:
@@ -310,6 +314,10 @@ class ReplayResult:
     dr_baselines: list = field(default_factory=list)
     window_s: tuple[float, float] | None = None
     summary: dict = field(default_factory=dict)
+    headings: list = field(default_factory=list)       # FusionCore.headings, t_s from log start
+    notices: list = field(default_factory=list)        # (t_s from log start, severity, text)
+    imu_gaps: list = field(default_factory=list)       # (t_s from log start, length s)
+    ended_unaligned_s: float | None = None              # re-aligning since (log s) at the end
 
 
 _IMU_PREFERENCE = ("HIGHRES_IMU", "SCALED_IMU", "RAW_IMU")   # calibrated before raw
@@ -379,10 +387,15 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     trace = Trace()
     lo, hi = options.window_s or (-np.inf, np.inf)
     attitude = cfg.alignment.heading_source == "autopilot"
+    gaps, t_imu_prev = [], None
     for t, s in input_stream(log, imu_src, gnss_src, options.gnss_delay_s, attitude):
         rel = t - t0
         if not lo <= rel <= hi:
             continue
+        if isinstance(s, ImuSample):
+            if t_imu_prev is not None and rel - t_imu_prev > max_dt_s:
+                gaps.append((t_imu_prev, rel - t_imu_prev))
+            t_imu_prev = rel
         active = [k for k, o in enumerate(options.outages) if o.contains(rel)]
         if isinstance(s, GnssFix) and active:
             continue                                  # withheld from KNS
@@ -410,6 +423,12 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
                           | _filter_counters(core),
                           [(t.t_s - t0, t.old, t.new, t.reason) for t in core.modes.transitions],
                           comparisons, dr, options.window_s)
+    result.headings = [dict(h, t_s=h["t_s"] - t0) for h in core.headings]
+    result.notices = [(t - t0, sev, text) for t, sev, text in core.notices]
+    result.imu_gaps = gaps
+    if core.filter is None:                # re-aligning when the log ended
+        result.ended_unaligned_s = next((t.t_s - t0 for t in reversed(core.modes.transitions)
+                                         if t.new == "align"), None)
     result.summary = summarize(result, imu_t)
     return result
 
@@ -503,6 +522,8 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
             last = np.nonzero(ok)[0][-1]
             res.t_eval_s = float(ti[last])
             res.kns_drift_h_m = float(kns_h[last])
+            sig = out["gps"]["sigma_ned_m"][inside[last]]
+            res.kns_sigma_h_m = float(np.hypot(sig[0], sig[1]))   # as ODOMETRY reports it
             res.dr_drift_h_m = float(dr_h[last])
             res.kns_max_h_m = float(np.max(kns_h[ok]))
             res.dr_max_h_m = float(np.max(dr_h[ok]))
@@ -513,9 +534,11 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         ta = att.t_s - t0
         e_ap = autopilot_euler_imu_frame(att)
         e_k = trace.euler_rad.copy()
+        e_k[:, 0] = np.unwrap(e_k[:, 0])                  # roll and yaw pass +-180 deg
         e_k[:, 2] = np.unwrap(e_k[:, 2])
         k_e = _interp_kns(ta, y=e_k)
         d_e = k_e - e_ap
+        d_e[:, 0] = wrap_pi(d_e[:, 0])
         d_e[:, 2] = wrap_pi(d_e[:, 2])
         # tilt: angle between the two estimates of the down direction in the body frame
         # (the bottom rows of C_nb; independent of heading, defined at any attitude)
@@ -550,6 +573,45 @@ def _stats(x) -> dict:
 
 
 _REACHED_END_S = 1.0   # the solution reached the end: within this of the last IMU sample, s
+# below this IMU rate a warning: between samples a manoeuvring vehicle turns by degrees
+# (a copter's 100-200 deg/s, a plane's roll-in) that the mechanization cannot resolve
+MIN_IMU_RATE_HZ = 20.0
+
+
+def warnings_and_failures(r: ReplayResult, imu_rate_hz: float) -> tuple[list[str], list[str]]:
+    """What the replay warns about (gaps, a slow IMU, where the heading came from and
+    when, time corrections, the core's warnings) and why it failed (ended unaligned)."""
+    warnings, failures = [], []
+    if r.imu_gaps:
+        t, dt = max(r.imu_gaps, key=lambda g: g[1])
+        c = r.fusion_counters
+        warnings.append(
+            f"{len(r.imu_gaps)} IMU gap(s), the longest {dt:.1f} s at {t:.1f} s; "
+            f"{c.get('imu_gap_bridged', 0)} bridged, {c.get('realignments', 0)} re-alignment(s)")
+    if np.isfinite(imu_rate_hz) and imu_rate_hz < MIN_IMU_RATE_HZ:
+        warnings.append(f"IMU at {imu_rate_hz:.1f} Hz, below {MIN_IMU_RATE_HZ:g} Hz: "
+                        "too slow for a manoeuvring vehicle's attitude (coning, turns "
+                        "between samples); expect large errors in manoeuvres")
+    for h in r.headings:
+        sigma = f" +- {h['sigma_deg']:.1f} deg" if h.get("sigma_deg") is not None else ""
+        warnings.append(f"heading from {h['source']} at {h['t_s']:.1f} s: "
+                        f"{h['yaw_deg'] % 360.0:.1f} deg{sigma}")
+    c = r.fusion_counters
+    if c.get("imu_interval_fixed"):
+        warnings.append(f"{c['imu_interval_fixed']} IMU sample(s) whose interval disagreed "
+                        "with the timeline: integrated over the timeline's advance")
+    if c.get("time_uncertain"):
+        warnings.append(f"the timeline was uncertain {c['time_uncertain']} time(s) (clock restart)")
+    if r.log.format == "tlog":
+        warnings.append("timeline: the telemetry's receive times (the link's jitter and "
+                        "latency are in every sample's time)")
+    for t, sev, text in r.notices:
+        if sev in ("warning", "critical"):
+            warnings.append(f"{t:.1f} s: {text}")
+    if r.ended_unaligned_s is not None:
+        failures.append(f"the log ended unaligned: re-aligning since {r.ended_unaligned_s:.1f} s "
+                        "(no solution at the end)")
+    return warnings, failures
 
 
 def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
@@ -569,6 +631,8 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
         "mode_transitions": [{"t_s": t, "from": o, "to": n, "reason": why}
                              for t, o, n, why in r.transitions],
         "fusion_counters": r.fusion_counters, "log_counters": log.counters.as_dict(),
+        "headings": r.headings,
+        "imu_gaps": [{"t_s": t, "length_s": dt} for t, dt in r.imu_gaps],
         "references": {k: {"source": v.source, "records": len(v)}
                        for k, v in log.reference.items()},
     }
@@ -598,8 +662,11 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
             dp = a["d_ned_m"][m]
             ap["horizontal_m"] = _stats(np.hypot(dp[:, 0], dp[:, 1]))
             ap["down_m"] = _stats(dp[:, 2])
+        every = np.isfinite(a["tilt_rad"])          # wherever KNS has a solution
+        ap["tilt_all_deg"] = _stats(np.degrees(a["tilt_rad"][every]))
         s["vs_autopilot"] = ap
     s["gnss_outages"] = [o.as_dict() for o in r.outages]
+    s["warnings"], s["failures"] = warnings_and_failures(r, s["imu_rate_hz"])
     return s
 
 

@@ -78,11 +78,20 @@ def replay_flight_log(args) -> dict:
                             outages=tuple(args.gnss_outage or ()), heading=args.heading,
                             gnss_delay_s=args.gnss_delay, window_s=args.window,
                             vehicle=args.vehicle)
-    result = replay_log(log, cfg, options)
+    try:
+        result = replay_log(log, cfg, options)
+    except ValueError as exc:                # no IMU, no GNSS, never aligned: said in the
+        args.out.mkdir(parents=True, exist_ok=True)          # summary too, then exit 2
+        failed = {"log": Path(args.log).name, "format": log.format, "failures": [str(exc)],
+                  "log_counters": log.counters.as_dict(), "files": ["summary.json"]}
+        (args.out / "summary.json").write_text(json.dumps(failed, indent=2, default=str) + "\n")
+        raise
     result.summary["config"]["file"] = str(config_file)
     paths = write_outputs(result, args.out, plots=not args.no_plots)
     print(format_summary(result.summary))
     print("written: " + ", ".join(str(p) for p in paths))
+    if result.summary["failures"]:           # outputs written, but no usable solution
+        raise ValueError(f"{args.log}: " + "; ".join(result.summary["failures"]))
     return result.summary
 
 
@@ -101,6 +110,8 @@ def format_summary(s: dict) -> str:
                 for reason, n in counts.items() if reason != "accepted"]
     if rejected:
         lines.append(f"  skipped while reading: {', '.join(rejected)}")
+    for w in s.get("warnings", []):
+        lines.append(f"  warning: {w}")
     if "vs_gps" in s:
         g = s["vs_gps"]
         lines.append(f"  KNS - GPS horizontal: {_fmt(g['horizontal_m'], 'm')}; "
@@ -109,6 +120,8 @@ def format_summary(s: dict) -> str:
         a = s["vs_autopilot"]
         lines.append(f"  KNS - autopilot roll: {_fmt(a['roll_deg'], 'deg')}; "
                      f"pitch: {_fmt(a['pitch_deg'], 'deg')}; yaw: {_fmt(a['yaw_deg'], 'deg')}")
+        if a.get("tilt_all_deg"):
+            lines.append(f"  KNS - autopilot tilt, whole log: {_fmt(a['tilt_all_deg'], 'deg')}")
     for o in s.get("gnss_outages", []):
         kns, dr = o["kns_drift_h_m"], o["dr_drift_h_m"]
         if kns is None or (isinstance(kns, float) and math.isnan(kns)):
