@@ -126,7 +126,11 @@ def test_synthetic_tlog_replay(synthetic_tlog):
     assert s["reached_end"]
     assert [(t["from"], t["to"]) for t in s["mode_transitions"]][:2] == [
         ("align", "inertial"), ("inertial", "gnss")]
-    assert s["config"]["heading_deg"] == pytest.approx(YAW_DEG, abs=1e-4)
+    # the heading: the autopilot's yaw at the moment of alignment, said with its time
+    (h,) = s["headings"]
+    assert h["source"] == "autopilot" and h["t_s"] == s["aligned_at_s"]
+    assert h["yaw_deg"] == pytest.approx(YAW_DEG, abs=1e-4)
+    assert any(w.startswith("heading from autopilot at ") for w in s["warnings"])
     assert s["vs_gps"]["horizontal_m"]["max"] < 0.1
     assert s["vs_autopilot"]["roll_deg"]["max"] < 0.5
     assert s["vs_autopilot"]["yaw_deg"]["max"] < 1.0

@@ -139,7 +139,11 @@ def test_ulog_replay_aligns_and_sits_on_gps(ulog_path):
     assert s["reached_end"] and s["imu_rate_hz"] == pytest.approx(100.0, rel=1e-3)
     assert [(t["from"], t["to"]) for t in s["mode_transitions"]][:2] == [
         ("align", "inertial"), ("inertial", "gnss")]
-    assert s["config"]["heading_deg"] == pytest.approx(YAW_DEG, abs=1e-3)
+    # the heading: the autopilot's yaw at the moment of alignment, said with its time
+    (h,) = s["headings"]
+    assert h["source"] == "autopilot" and h["t_s"] == s["aligned_at_s"]
+    assert h["yaw_deg"] == pytest.approx(YAW_DEG, abs=1e-3)
+    assert any(w.startswith("heading from autopilot at ") for w in s["warnings"])
     assert s["vs_gps"]["horizontal_m"]["max"] < 0.5
     assert s["vs_autopilot"]["roll_deg"]["max"] < 0.5
     assert s["vs_autopilot"]["yaw_deg"]["max"] < 1.0
