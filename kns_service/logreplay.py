@@ -814,6 +814,29 @@ def _difference_axis(ax, settled, floor: float, ylabel: str) -> None:
     ax.grid(alpha=0.3)
 
 
+def _broken(t, y, max_gap_s: float = TRACE_GAP_S, wrap: float | None = None):
+    """``(t, y)`` with NaN rows inserted where the samples are more than ``max_gap_s``
+    apart (a gap is drawn as a gap) and, with ``wrap`` (e.g. 180 deg), where ``y`` jumps by
+    more than ``wrap`` between samples (a +-180 deg wrap is not a vertical line)."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    if len(t) < 2:
+        return t, y
+    brk = np.diff(t) > max_gap_s
+    if wrap is not None:
+        jump = np.abs(np.diff(y, axis=0)) > wrap
+        brk |= jump if jump.ndim == 1 else jump.any(axis=1)
+    idx = np.nonzero(brk)[0] + 1
+    return (np.insert(t, idx, np.nan),
+            np.insert(y, idx, np.nan, axis=0))
+
+
+def _limits_of(*xs) -> tuple[float, float] | None:
+    """Smallest and largest finite values over the arrays ``xs``; None when none."""
+    v = np.concatenate([np.ravel(np.asarray(x, float)) for x in xs if len(x)] or [np.zeros(0)])
+    v = v[np.isfinite(v)]
+    return (float(v.min()), float(v.max())) if len(v) else None
+
+
 def write_plots(r: ReplayResult, out: Path) -> list[Path]:
     """PNG plots: ``track.png`` (north/east, m, of KNS, GPS, the autopilot and the outage
     baselines), ``position_vs_gps.png`` (KNS minus GPS, NED m, with the KNS 2-sigma band),
@@ -835,14 +858,20 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         fig, (ax,) = _figure(1, 5.0)
         n, e = ne(g["lat_rad"], g["lon_rad"])
         ax.plot(e, n, ".", ms=2, color="0.5", label="GPS")
+        drawn_n, drawn_e = [n], [e]                 # the axes hold every track drawn
         pos = log.reference.get("autopilot_position")
         if pos is not None and len(pos):
             pn, pe = ne(pos["lat_rad"], pos["lon_rad"])
             ax.plot(pe, pn, "-", lw=0.8, color="tab:blue", label=f"autopilot ({pos.source})")
+            drawn_n.append(pn)
+            drawn_e.append(pe)
         kn, ke = ne(tr.lat_rad, tr.lon_rad)
         jump = np.concatenate([[False], np.diff(tr.reset_counter) != 0])   # no line over resets
-        kn_aided = np.where(tr.gnss_withheld | jump, np.nan, kn)
+        gap = np.concatenate([[False], np.diff(tr.t_s) > TRACE_GAP_S])     # nor over gaps
+        kn_aided = np.where(tr.gnss_withheld | jump | gap, np.nan, kn)
         ax.plot(ke, kn_aided, "-", lw=0.9, color="tab:red", label="KNS")
+        drawn_n.append(kn)
+        drawn_e.append(ke)
         for k, (o, base) in enumerate(zip(r.outages, r.dr_baselines)):
             if base is None or len(base.t_s) < 2:
                 continue
@@ -851,8 +880,11 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
                     label="KNS, GNSS withheld" if k == 0 else None)
             bn, be = ne(np.array(base.lat_rad), np.array(base.lon_rad))
             ax.plot(be, bn, "--", lw=1.0, color="k", label="dead reckoning" if k == 0 else None)
-        span = max(np.ptp(n), np.ptp(e), 10.0)
-        cn, ce = 0.5 * (n.max() + n.min()), 0.5 * (e.max() + e.min())
+            drawn_n.append(bn)
+            drawn_e.append(be)
+        (n_lo, n_hi), (e_lo, e_hi) = _limits_of(*drawn_n), _limits_of(*drawn_e)
+        span = max(n_hi - n_lo, e_hi - e_lo, 10.0)
+        cn, ce = 0.5 * (n_hi + n_lo), 0.5 * (e_hi + e_lo)
         ax.set_xlim(ce - 0.65 * span, ce + 0.65 * span)
         ax.set_ylim(cn - 0.65 * span, cn + 0.65 * span)
         ax.set_aspect("equal", adjustable="box")
@@ -869,10 +901,17 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
             _shade_outages(ax, r.outages)
             sg = 2.0 * d["sigma_ned_m"][:, k]
-            ax.fill_between(d["t_s"], -sg, sg, color="tab:red", alpha=0.15, lw=0,
+            ax.fill_between(d["t_s"], -sg, sg, color="tab:red", alpha=0.12, lw=0,
                             label="KNS 2 sigma")
-            ax.plot(d["t_s"], d["d_ned_m"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
-            _difference_axis(ax, d["d_ned_m"][m, k], 1.0, f"{name}, m")
+            ax.plot(*_broken(d["t_s"], d["d_ned_m"][:, k]), lw=0.8, color="tab:red",
+                    label="KNS - GPS")
+            # the axis spans the errors (a sigma far above them would flatten them), the
+            # band up to three times that
+            lim = _robust_limit(d["d_ned_m"][m, k], 0.2)
+            band = np.nanmedian(sg[m]) if m.any() else np.nan
+            if np.isfinite(band):
+                lim = max(lim, min(1.15 * band, 3.0 * lim))
+            _difference_axis(ax, [lim / 1.3], 0.2, f"{name}, m")
         axes[0].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{title}: position minus GPS (grey: GNSS withheld)")
         axes[-1].set_xlabel("time from log start, s")
@@ -881,9 +920,10 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         a = c.get("autopilot", {})
         for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
             _shade_outages(ax, r.outages)
-            ax.plot(d["t_s"], d["d_v_ned_mps"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
+            ax.plot(*_broken(d["t_s"], d["d_v_ned_mps"][:, k]), lw=0.8, color="tab:red",
+                    label="KNS - GPS")
             if "d_v_ned_mps" in a:
-                ax.plot(a["t_s"], a["d_v_ned_mps"][:, k], lw=0.8, color="tab:blue",
+                ax.plot(*_broken(a["t_s"], a["d_v_ned_mps"][:, k]), lw=0.8, color="tab:blue",
                         label="KNS - autopilot", alpha=0.8)
             _difference_axis(ax, d["d_v_ned_mps"][m, k], 0.3, f"v {name}, m/s")
         axes[0].legend(loc="upper right", fontsize=8)
@@ -897,7 +937,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         d = np.degrees(a["d_euler_rad"])
         for k, (ax, name) in enumerate(zip(axes, ("roll", "pitch", "yaw"))):
             _shade_outages(ax, r.outages)
-            ax.plot(a["t_s"], d[:, k], lw=0.8, color="tab:purple")
+            ax.plot(*_broken(a["t_s"], d[:, k], wrap=180.0), lw=0.8, color="tab:purple")
             ax.axhline(0.0, color="k", lw=0.5)
             _difference_axis(ax, d[m, k], 2.0, f"{name}, deg")
         src = log.reference["autopilot_attitude"].source

@@ -16,7 +16,8 @@ Records used (field units as ArduPilot logs them):
   :class:`RadarAltitude`.
 - The autopilot's solution: ``ATT`` (Roll, Pitch, Yaw deg) -> ``autopilot_attitude``;
   ``XKF1``/``NKF1``/``EKF1`` (VN, VE, VD m/s; core ``C`` = 0 when logged) ->
-  ``autopilot_velocity``; ``POS`` (Lat, Lng deg, Alt m MSL) -> ``autopilot_position``.
+  ``autopilot_velocity``; ``POS`` (Lat, Lng deg, Alt m MSL) -> ``autopilot_position``,
+  or without POS the EKF's PN, PE, PD (m) about an origin fitted to the GPS.
   Without any EKF record, or with ``AHRS_EKF_USE = 0`` (the EKF ran beside the DCM,
   which the autopilot flew on), ATT is the DCM's, which reports the vehicle body frame
   turned from the IMU frame by AHRS_TRIM_X/Y/Z; the series says so in its ``attrs``.
@@ -33,6 +34,7 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 from pymavlink import DFReader
 
 from drivers.counters import Counters, Reason
@@ -88,6 +90,7 @@ class _DataflashDecoder:
         self.gpa: dict[tuple[int, float], tuple] = {}
         self.att_rows: list[tuple] = []
         self.ekf_rows: dict[str, list[tuple]] = {k: [] for k in _EKF_TYPES}
+        self.ekf_pos_rows: dict[str, list[tuple]] = {k: [] for k in _EKF_TYPES}   # PN PE PD
         self.pos_rows: list[tuple] = []
         self.params: dict[str, float] = {}
         self.messages: list[str] = []
@@ -120,6 +123,9 @@ class _DataflashDecoder:
         elif kind in _EKF_TYPES:
             if _field(m, "C", 0) == 0:
                 self.ekf_rows[kind].append((t, m.VN, m.VE, m.VD))
+                pn, pe, pd = _field(m, "PN"), _field(m, "PE"), _field(m, "PD")
+                if None not in (pn, pe, pd):
+                    self.ekf_pos_rows[kind].append((t, float(pn), float(pe), float(pd)))
         elif kind == "POS":
             self.pos_rows.append((t, math.radians(m.Lat), math.radians(m.Lng),
                                   m.Alt + self.geoid_undulation_m))
@@ -186,10 +192,13 @@ class _DataflashDecoder:
         if ekf is None or self.params.get("AHRS_EKF_USE", 1.0) == 0.0:
             att_attrs = {"frame": "vehicle", "trim_rad": tuple(
                 self.params.get(f"AHRS_TRIM_{a}", 0.0) for a in "XYZ")}
+        position = reference_from_rows("autopilot_position", "POS", self.pos_rows)
+        if position is None and ekf is not None and "gps" in reference:
+            position = _ekf_position(ekf, self.ekf_pos_rows[ekf], reference["gps"])
         series = [
             reference_from_rows("autopilot_attitude", "ATT", self.att_rows, att_attrs),
             reference_from_rows("autopilot_velocity", ekf or "", self.ekf_rows.get(ekf, [])),
-            reference_from_rows("autopilot_position", "POS", self.pos_rows),
+            position,
         ]
         reference.update({s.name: s for s in series if s is not None})
         firmware = next((msg for msg in self.messages
@@ -202,6 +211,35 @@ class _DataflashDecoder:
                                                           self.params.get(f"GPS_POS_{a}", 0.0))
                                           for a in "XYZ")}
         return LogData(path, "dataflash", "device", samples, reference, self.counters, meta)
+
+
+_EARTH_RADIUS_M = 6378137.0
+
+
+def _ekf_position(ekf: str, rows: list[tuple], gps) -> object | None:
+    """The autopilot's position from its EKF's PN, PE, PD (m from the EKF's origin) where
+    the log has no POS: the origin (not logged without ORGN) is placed where the EKF's
+    track sits on the GPS's, the median of GPS minus EKF over the GPS epochs (a local
+    tangent plane at the first fix; the series' ``attrs`` say so). Columns as POS."""
+    if len(rows) < 2 or len(gps) < 2:
+        return None
+    a = np.asarray(rows, float)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    lat0, lon0, h0 = float(gps["lat_rad"][0]), float(gps["lon_rad"][0]), float(gps["h_m"][0])
+    k_e = _EARTH_RADIUS_M * math.cos(lat0)
+    g_ned = np.column_stack([(gps["lat_rad"] - lat0) * _EARTH_RADIUS_M,
+                             (gps["lon_rad"] - lon0) * k_e, h0 - gps["h_m"]])
+    inside = (gps.t_s >= a[0, 0]) & (gps.t_s <= a[-1, 0])
+    if not inside.any():
+        return None
+    e_ned = np.column_stack([np.interp(gps.t_s[inside], a[:, 0], a[:, k]) for k in (1, 2, 3)])
+    origin = np.median(g_ned[inside] - e_ned, axis=0)
+    ned = a[:, 1:] + origin
+    out = [(t, lat0 + n / _EARTH_RADIUS_M, lon0 + e / k_e, h0 - d)
+           for t, (n, e, d) in zip(a[:, 0], ned)]
+    return reference_from_rows("autopilot_position", f"{ekf} PN/PE/PD", out,
+                               {"origin": "fitted to GPS (median offset): the EKF's own "
+                                          "origin is not logged"})
 
 
 def _vehicle(firmware: str | None) -> str | None:
