@@ -21,7 +21,7 @@ from .configschema import param
 from .modes import ModeConfig, ModeController
 from .nav import calibration
 from .nav.alignment import gyrocompass, level
-from .nav.attitude import euler_to_quat, quat_mul, quat_normalize, quat_to_euler
+from .nav.attitude import euler_to_quat, quat_mul, quat_normalize, quat_to_dcm, quat_to_euler
 from .nav.earth import G0_MPS2
 from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
@@ -43,6 +43,10 @@ INCONSISTENT_NOTICE_S = 10.0    # fusion s an update stays inconsistent before i
 # this many fusion s: the position/velocity resets did not help, the attitude is wrong
 REALIGN_DIVERGENCES = 2
 REALIGN_DIVERGENCE_WINDOW_S = 30.0
+# ... and the tilt disagrees with the tilt monitor (an independent tilt filter beside the
+# navigation filter) by more than this many sigmas of the two together: a divergence
+# from anything else (a slow IMU in a manoeuvre, a bad receiver) is not re-aligned
+REALIGN_TILT_SIGMAS = 4.0
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
 INCONSISTENCY_SCALES = {"radar_alt": ("v",), "gnss_pos": ("h", "v")}
@@ -225,6 +229,8 @@ class FusionCore:
         self._last_speed: tuple[float, float, float] | None = None   # fusion s, m/s, m/s^2
         self._last_v: tuple[float, np.ndarray] | None = None   # fusion s, NED velocity m/s
         self._divergences: list[float] = []       # fusion s of the recent divergence resets
+        # the tilt monitor: levelling beside the aligned filter (the re-alignment's check)
+        self._tilt_monitor: TiltFilter | None = None
         # where each heading came from: {"t_s", "source", "yaw_deg", "sigma_deg"}
         self.headings: list[dict] = []
 
@@ -329,6 +335,8 @@ class FusionCore:
         self._last_omega_b = dth / dt
         if self._gsf is not None:
             self._gsf.push_imu(dth, dv, dt, *self._speed_for_levelling(t_s))
+        if self._tilt_monitor is not None and self.filter is not None:
+            self._tilt_monitor.push(dth, dv, dt, *self._speed_for_levelling(t_s))
         if self.filter is None:
             self._accumulate_alignment(dth, dv, dt, t_s)
             return
@@ -454,9 +462,10 @@ class FusionCore:
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
+        g = self.cfg.alignment.gsf
+        self._tilt_monitor = TiltFilter(g, self.filter.ins.state.q_nb[0], w_b)
         if pending:
             # the yaw estimator on from the levelled attitude and the window's gyro mean
-            g = self.cfg.alignment.gsf
             self._gsf = YawGsf(g, TiltFilter(g, self.filter.ins.state.q_nb[0], w_b))
         else:
             self._gsf = None
@@ -491,18 +500,37 @@ class FusionCore:
             f"heading aligned in motion by the yaw estimator: {np.degrees(psi) % 360:.0f} "
             f"deg, sigma {np.degrees(sigma):.1f} deg")))
 
-    def _realign(self, t_s: float, why: str) -> None:
+    def _tilt_disagreement(self) -> tuple[float, float]:
+        """(angle between the filter's and the tilt monitor's down axes, its 1-sigma), rad:
+        the sigma of the two together (the filter's tilt covariance, the monitor's
+        configured tilt_sigma_deg)."""
+        f, mon = self.filter, self._tilt_monitor
+        if mon is None:
+            return 0.0, np.inf
+        d_f = quat_to_dcm(f.ins.state.q_nb[0])[2]
+        d_m = quat_to_dcm(mon.q_nb)[2]
+        angle = float(np.arccos(np.clip(d_f @ d_m, -1.0, 1.0)))
+        var_f = 0.0
+        if "psi" in f.layout:
+            i = f.layout["psi"].start
+            var_f = float(f.P[0, i, i] + f.P[0, i + 1, i + 1])
+        return angle, float(np.sqrt(var_f + np.radians(self.cfg.alignment.gsf.tilt_sigma_deg) ** 2))
+
+    def _realign(self, t_s: float, why: str, keep_tilt: bool = False) -> None:
         """The attitude can no longer be trusted: the filter is dropped and the vehicle
         aligned again by the same machinery as at the start (levelled at rest, or in
         motion; the start's prior calibration, not what the filter learnt: whatever
         upset the attitude may have upset its sensor estimates too); the discontinuity
-        is counted in ``reset_counter`` and announced."""
+        is counted in ``reset_counter`` and announced. ``keep_tilt``: the tilt monitor saw
+        every IMU sample (no gap) and disagrees with the filter: its levelling is kept."""
         self.counters["realignments"] += 1
         self.reset_counter += 1
         self.filter = self.gnss = self.rvs = self.drag = None
         self._align = _AlignWindow()
         g = self.cfg.alignment.gsf
-        self._gsf = YawGsf(g, TiltFilter(g))
+        mon, self._tilt_monitor = self._tilt_monitor, None
+        self._gsf = YawGsf(g, mon if keep_tilt and mon is not None and mon.levelled
+                           else TiltFilter(g))
         self._divergences.clear()
         self._gnss_suspect = False
         self._inconsistent_since.clear()
@@ -575,11 +603,15 @@ class FusionCore:
         if g.divergence_resets[0] != diverged:
             self._divergences = [t for t in self._divergences
                                  if t_s - t <= REALIGN_DIVERGENCE_WINDOW_S] + [t_s]
-            if len(self._divergences) >= REALIGN_DIVERGENCES:
+            angle, sigma = self._tilt_disagreement()
+            if (len(self._divergences) >= REALIGN_DIVERGENCES
+                    and angle > REALIGN_TILT_SIGMAS * sigma):
                 self._realign(t_s, (
                     f"attitude inconsistent: {len(self._divergences)} resets to GNSS within "
                     f"{REALIGN_DIVERGENCE_WINDOW_S:g} s, each after {g.reacquire_after} good "
-                    f"fixes in a row outside the innovation gate"))
+                    f"fixes in a row outside the innovation gate, and the tilt "
+                    f"{np.degrees(angle):.0f} deg off the tilt monitor's (sigma "
+                    f"{np.degrees(sigma):.1f} deg)"), keep_tilt=True)
                 return
             self.notices.append((t_s, "warning", (
                 f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
