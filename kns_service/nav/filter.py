@@ -71,8 +71,12 @@ class FilterConfig:
                                     doc="GNSS back after a gap this long: reset to it")
     gnss_use_position: bool = param(True)
     gnss_use_vertical_velocity: bool = param(True)
-    gnss_pos_white_sigma_m: float = param(0.2, min=0.01, unit="m")
-    gnss_vel_sigma_mps: float = param(0.015, min=0.001, unit="m/s", doc="if not reported")
+    gnss_pos_white_sigma_m: float = param(
+        0.2, min=0.01, unit="m", doc="white position noise; the floor under the receiver's "
+                                     "reported accuracy (docs/config.md, GNSS accuracy)")
+    gnss_vel_sigma_mps: float = param(
+        0.015, min=0.001, unit="m/s", doc="white velocity noise; the floor under the "
+                                          "receiver's reported speed accuracy")
     rvs_states: bool = param(True, doc="estimate the RVS misalignment, latency (and "
                                        "Doppler scale in full)")
     rvs_learn_with_gnss: bool = param(True, doc="fuse the Doppler while GNSS is valid too")
