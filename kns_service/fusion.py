@@ -527,6 +527,7 @@ class FusionCore:
         self.reset_counter += 1
         self.filter = self.gnss = self.rvs = self.drag = None
         self._align = _AlignWindow()
+        self._position0 = None           # where it is now: the next fix's (not the first)
         g = self.cfg.alignment.gsf
         mon, self._tilt_monitor = self._tilt_monitor, None
         self._gsf = YawGsf(g, mon if keep_tilt and mon is not None and mon.levelled

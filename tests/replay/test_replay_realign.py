@@ -1,0 +1,57 @@
+"""Re-alignment and failing loudly on the shared real logs.
+
+GIVEN the ArduCopter 3.3 loiter log whose records all stop for 22 s in flight (from
+~30.9 s), and the PX4 log without GNSS
+WHEN each is replayed with default settings (as `kns replay LOG` does)
+THEN the gap is not bridged but re-aligned: one re-alignment, counted, in reset_counter,
+the covariance reset to the initial one (the horizontal sigma after it far above the one
+before), the tilt against the autopilot 5 deg rms or less over the whole log, the gap and
+the headings' sources in the warnings; the PX4 log exits 2 and its summary.json says why.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.logs import read_log
+from kns_service.cli import main
+from kns_service.logreplay import DEFAULT_PROFILE, ReplayOptions, load_fusion_config, replay_log
+
+LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
+GAP_LOG = LOGS / "arducopter-3.3dev-loiter-rtl-gap.bin"
+NO_GNSS = LOGS / "px4-sample-no-gnss.ulg"
+
+
+@pytest.mark.skipif(not GAP_LOG.exists(), reason="shared logs not present")
+def test_gap_in_flight_is_realigned_and_tilt_holds():
+    r = replay_log(read_log(GAP_LOG), load_fusion_config(DEFAULT_PROFILE), ReplayOptions())
+    s = r.summary
+    assert s["fusion_counters"]["realignments"] == 1
+    assert s["fusion_counters"]["imu_gap_bridged"] == 0
+    (gap,) = s["imu_gaps"]
+    assert gap["length_s"] > 20.0 and 30.0 < gap["t_s"] < 32.0
+    realign = next(t for t in s["mode_transitions"] if t["to"] == "align" and t["from"] != "align")
+    assert "IMU gap" in realign["reason"]
+    # counted in reset_counter, the covariance started again
+    tr = r.trace
+    before = tr.t_s < gap["t_s"]
+    after = tr.t_s > gap["t_s"] + gap["length_s"]
+    assert tr.reset_counter[after][0] > tr.reset_counter[before][-1]
+    sig_h = np.hypot(tr.sigma_ned_m[:, 0], tr.sigma_ned_m[:, 1])
+    assert sig_h[after][0] > 3.0 * sig_h[before][-1]
+    assert s["vs_autopilot"]["tilt_all_deg"]["rms"] <= 5.0
+    assert s["reached_end"] and not s["failures"]
+    assert any("IMU gap" in w for w in s["warnings"])
+    assert sum(w.startswith("heading from ") for w in s["warnings"]) == 2
+
+
+@pytest.mark.skipif(not NO_GNSS.exists(), reason="shared logs not present")
+def test_no_gnss_exits_2_with_the_reason_in_the_summary(tmp_path, capsys):
+    rc = main(["replay", str(NO_GNSS), "--no-plots", "--out", str(tmp_path / "out")])
+    assert rc == 2
+    assert "no GNSS" in capsys.readouterr().err
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert any("no GNSS" in f for f in s["failures"])
