@@ -4,8 +4,8 @@ GIVEN the ArduCopter 3.3 loiter log whose records all stop for 22 s in flight (f
 ~30.9 s), and the PX4 log without GNSS
 WHEN each is replayed with default settings (as `kns replay LOG` does)
 THEN the gap is not bridged but re-aligned: one re-alignment, counted, in reset_counter,
-the covariance reset to the initial one (the horizontal sigma after it far above the one
-before), the tilt against the autopilot 5 deg rms or less over the whole log, the gap and
+the covariance reset to the initial one (the horizontal sigma after it as at the first
+alignment, above the one before), the tilt against the autopilot 5 deg rms or less over the whole log, the gap and
 the headings' sources in the warnings; the PX4 log exits 2 and its summary.json says why.
 """
 from __future__ import annotations
@@ -41,7 +41,9 @@ def test_gap_in_flight_is_realigned_and_tilt_holds():
     after = tr.t_s > gap["t_s"] + gap["length_s"]
     assert tr.reset_counter[after][0] > tr.reset_counter[before][-1]
     sig_h = np.hypot(tr.sigma_ned_m[:, 0], tr.sigma_ned_m[:, 1])
-    assert sig_h[after][0] > 3.0 * sig_h[before][-1]
+    # the covariance starts again from the initial one: as at the first alignment
+    assert sig_h[after][0] == pytest.approx(sig_h[0], rel=0.05)
+    assert sig_h[after][0] > 1.5 * sig_h[before][-1]
     assert s["vs_autopilot"]["tilt_all_deg"]["rms"] <= 5.0
     assert s["reached_end"] and not s["failures"]
     assert any("IMU gap" in w for w in s["warnings"])
