@@ -57,3 +57,32 @@ def test_no_gnss_exits_2_with_the_reason_in_the_summary(tmp_path, capsys):
     assert "no GNSS" in capsys.readouterr().err
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert any("no GNSS" in f for f in s["failures"])
+
+
+@pytest.mark.skipif(not GAP_LOG.exists(), reason="shared logs not present")
+def test_autopilot_position_from_the_ekf_where_pos_is_absent():
+    """The 3.3 log has EKF1 but no POS: its PN/PE/PD about an origin fitted to the GPS
+    sit on the GPS track within the EKF's own error (metres), through the flight."""
+    log = read_log(GAP_LOG)
+    pos, g = log.reference["autopilot_position"], log.reference["gps"]
+    assert pos.source == "EKF1 PN/PE/PD" and "fitted to GPS" in pos.attrs["origin"]
+    lat = np.interp(g.t_s, pos.t_s, pos["lat_rad"])
+    lon = np.interp(g.t_s, pos.t_s, pos["lon_rad"])
+    d_h = 6378137.0 * np.hypot(lat - g["lat_rad"], (lon - g["lon_rad"]) * np.cos(g["lat_rad"]))
+    # (the first seconds, before the EKF fuses GPS, and the gap are metres off)
+    assert np.median(d_h) < 1.0 and np.percentile(d_h, 95) < 8.0, (np.median(d_h), d_h.max())
+    # and it moves with the vehicle: the track spans what the GPS's does
+    span = lambda x: np.ptp(x) * 6378137.0
+    assert span(pos["lat_rad"]) == pytest.approx(span(g["lat_rad"]), rel=0.2)
+
+
+def test_plot_lines_break_at_gaps_and_wraps():
+    from kns_service.logreplay import _broken, _limits_of
+    t = np.array([0.0, 0.1, 0.2, 5.0, 5.1])
+    y = np.array([170.0, 179.0, -179.0, 0.0, 1.0])
+    tb, yb = _broken(t, y, max_gap_s=3.0, wrap=180.0)
+    # a NaN before -179 (the wrap) and before 5.0 (the gap); nothing else changed
+    assert np.isnan(yb).sum() == 2 and np.isnan(tb).sum() == 2
+    assert list(yb[np.isfinite(yb)]) == list(y)
+    assert np.isnan(yb[2]) and np.isnan(tb[4])
+    assert _limits_of(np.array([1.0, np.nan]), np.array([-4.0]), np.zeros(0)) == (-4.0, 1.0)
