@@ -457,7 +457,10 @@ class FusionCore:
         if f_b is not None:
             self.filter.couple_tilt_to_accel_bias()
         pending = heading_source == "gnss"
-        self.gnss = GnssControl(fcfg, 1, heading_unknown=pending, heading_aligner="external")
+        # the yaw estimator aligns a pending heading; a known one is checked against the
+        # GNSS track at acquisition as before (GnssControl, gnss_heading_alignment)
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=pending,
+                                heading_aligner="external" if pending else "velocity")
         self.rvs = RvsControl(fcfg, 1, self.terrain)
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
