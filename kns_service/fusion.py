@@ -47,6 +47,7 @@ REALIGN_DIVERGENCE_WINDOW_S = 30.0
 # navigation filter) by more than this many sigmas of the two together: a divergence
 # from anything else (a slow IMU in a manoeuvre, a bad receiver) is not re-aligned
 REALIGN_TILT_SIGMAS = 4.0
+TILT_MONITOR_PERIOD_S = 0.02    # the monitor levels on increments summed to this (CPU: 50 Hz)
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
 INCONSISTENCY_SCALES = {"radar_alt": ("v",), "gnss_pos": ("h", "v")}
@@ -231,6 +232,7 @@ class FusionCore:
         self._divergences: list[float] = []       # fusion s of the recent divergence resets
         # the tilt monitor: levelling beside the aligned filter (the re-alignment's check)
         self._tilt_monitor: TiltFilter | None = None
+        self._monitor_sum = [np.zeros(3), np.zeros(3), 0.0]   # dtheta, dv, dt not yet pushed
         # where each heading came from: {"t_s", "source", "yaw_deg", "sigma_deg"}
         self.headings: list[dict] = []
 
@@ -336,7 +338,11 @@ class FusionCore:
         if self._gsf is not None:
             self._gsf.push_imu(dth, dv, dt, *self._speed_for_levelling(t_s))
         if self._tilt_monitor is not None and self.filter is not None:
-            self._tilt_monitor.push(dth, dv, dt, *self._speed_for_levelling(t_s))
+            acc = self._monitor_sum
+            acc[0], acc[1], acc[2] = acc[0] + dth, acc[1] + dv, acc[2] + dt
+            if acc[2] >= TILT_MONITOR_PERIOD_S - 1e-9:
+                self._tilt_monitor.push(acc[0], acc[1], acc[2], *self._speed_for_levelling(t_s))
+                self._monitor_sum = [np.zeros(3), np.zeros(3), 0.0]
         if self.filter is None:
             self._accumulate_alignment(dth, dv, dt, t_s)
             return
