@@ -5,6 +5,7 @@ Pure: no I/O, no clock reads (time is what the caller hands in); a terrain grid 
 when configured, is read once at construction."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -157,9 +158,9 @@ class NavSolution:
 
 def quality_from_sigma(sigma_h_m: float) -> int:
     """0-100: 100 at 1 m horizontal 1-sigma, 67 at 10 m, 33 at 100 m, 0 at 1 km."""
-    if not np.isfinite(sigma_h_m):
+    if not math.isfinite(sigma_h_m):
         return 0
-    return int(np.clip(round(100.0 * (1.0 - np.log10(max(sigma_h_m, 1.0)) / 3.0)), 0, 100))
+    return min(max(round(100.0 * (1.0 - math.log10(max(sigma_h_m, 1.0)) / 3.0)), 0), 100)
 
 
 def aged(sol: NavSolution, age_s: float, accel_sigma_mps2: float) -> NavSolution:
@@ -269,8 +270,10 @@ class FusionCore:
             if dt is None or dt <= 0.0:
                 return None
             return np.asarray(s.omega_b_radps) * dt, np.asarray(s.f_b_mps2) * dt, dt
-        integ = self._rates.setdefault(s.source, RateIntegrator())
-        dth, dv = integ.push(np.asarray(s.omega_b_radps), np.asarray(s.f_b_mps2), dt)
+        integ = self._rates.get(s.source)
+        if integ is None:
+            integ = self._rates[s.source] = RateIntegrator()
+        dth, dv = integ.push(s.omega_b_radps, s.f_b_mps2, dt)
         return dth, dv, dt
 
     def _imu_gap(self, gap_s: float) -> bool:
@@ -356,13 +359,13 @@ class FusionCore:
 
     def _accumulate_alignment(self, dth, dv, dt, t_s) -> None:
         a = self.cfg.alignment
-        f = dv / dt
+        w, f = dth / dt, dv / dt
         fix = self._fix
         # moving: the IMU says so, or a fresh fix does (steady cruise looks still to an IMU)
         gnss_moving = (fix is not None and t_s - fix[0] <= a.reference_max_age_s
                        and np.hypot(*fix[1].v_ned_mps[:2]) > a.max_still_speed_mps)
-        moving = (gnss_moving or np.linalg.norm(dth / dt) > np.radians(a.max_rate_dps)
-                  or abs(np.linalg.norm(f) - G0_MPS2) > a.max_accel_dev_mps2)
+        moving = (gnss_moving or math.sqrt(w.dot(w)) > math.radians(a.max_rate_dps)  # |w|, |f|
+                  or abs(math.sqrt(f.dot(f)) - G0_MPS2) > a.max_accel_dev_mps2)
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
@@ -702,7 +705,8 @@ class FusionCore:
             c_att[2, :] = c_att[:, 2] = 0.0
             c_att[2, 2] = np.pi**2
         sigma_h = float(np.sqrt(max(c_pos[0, 0] + c_pos[1, 1], 0.0) / 2.0))
-        ok = self.modes.mode != "align" and np.isfinite(s.lat_rad[0]) and np.isfinite(s.v_n_mps).all()
+        ok = (self.modes.mode != "align" and math.isfinite(s.lat_rad[0])
+              and np.isfinite(s.v_n_mps).all())
         return NavSolution(
             t_s=f.t_s, mode=self.modes.mode, valid=bool(ok),
             lat_rad=float(s.lat_rad[0]), lon_rad=float(s.lon_rad[0]), h_m=float(s.h_m[0]),

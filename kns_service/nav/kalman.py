@@ -5,21 +5,19 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from numba import njit
 from scipy.special import chdtri   # chi-square inverse survival (scipy.stats costs 1 s to import)
 
 
-def discretize(F, q_psd, dt_s):
-    """Transition Phi = I + F dt + (F dt)^2 / 2 from the continuous F (B, n, n), and the
-    process noise Qd = Qc dt (n, n) of a diagonal noise PSD given as its diagonal
-    ``q_psd`` (n,). The neglected Van Loan terms (F Qc + Qc F^T) dt^2 / 2 are below
-    1e-3 of Qd for propagation intervals of 0.1 s and less."""
+def transition(F, dt_s):
+    """Transition Phi = I + F dt + (F dt)^2 / 2 from the continuous F (B, n, n)."""
     n = F.shape[-1]
     Fdt = F * dt_s
     Phi = Fdt @ Fdt
     Phi *= 0.5
     Phi += Fdt
     Phi += np.eye(n)
-    return Phi, np.diag(q_psd * dt_s)
+    return Phi
 
 
 def predict(x, P, Phi, Qd):
@@ -32,24 +30,85 @@ def predict(x, P, Phi, Qd):
 
 def predict_blocks(x, P, Phi_ins, Phi_static, q_psd, dt_s):
     """Same as :func:`predict` for a block-diagonal transition diag(Phi_ins (B, m, m),
-    Phi_static (r, r)), with Qd = diag(q_psd) dt, q_psd (n,) or (B, n); P is updated in
-    place."""
-    m = Phi_ins.shape[-1]
-    PhiT = np.ascontiguousarray(np.swapaxes(Phi_ins, -1, -2))
-    P_ii = P[:, :m, :m]
-    P_ir = P[:, :m, m:]
-    P_rr = P[:, m:, m:]
-    new_ii = (Phi_ins @ P_ii) @ PhiT
-    new_ir = (Phi_ins @ P_ir) @ Phi_static.T
-    new_rr = (Phi_static @ P_rr) @ Phi_static.T
-    P[:, :m, :m] = new_ii
-    P[:, :m, m:] = new_ir
-    P[:, m:, :m] = np.swapaxes(new_ir, -1, -2)
-    P[:, m:, m:] = new_rr
-    idx = np.arange(P.shape[-1])
-    P[:, idx, idx] += q_psd * dt_s
-    x = np.concatenate([(Phi_ins @ x[:, :m, None])[..., 0], x[:, m:] @ Phi_static.T], axis=1)
-    return x, P
+    Phi_static (r, r)), with the process noise Qd = diag(q_psd) dt of a diagonal noise PSD
+    q_psd (n,) or (B, n) (the neglected Van Loan terms (F Qc + Qc F^T) dt^2 / 2 are below
+    1e-3 of Qd for intervals of 0.1 s and less); P is updated in place. A compiled loop
+    over the realizations (:func:`_predict_blocks`)."""
+    B, n = x.shape
+    q = np.ascontiguousarray(np.broadcast_to(np.asarray(q_psd, dtype=float), (B, n)))
+    x_new = np.empty((B, n))
+    _predict_blocks(np.ascontiguousarray(x, dtype=float), P,
+                    np.ascontiguousarray(Phi_ins, dtype=float),
+                    np.ascontiguousarray(Phi_static, dtype=float), q, float(dt_s), x_new)
+    return x_new, P
+
+
+@njit(cache=True, error_model="numpy")
+def _predict_blocks(x, P, Phi, Phi_s, q, dt, x_new):
+    """Per realization b: x_new[b] = diag(Phi[b], Phi_s) x[b] and, in place, P[b] <-
+    diag(Phi[b], Phi_s) P[b] diag(Phi[b], Phi_s)^T + diag(q[b]) dt, as the blocks
+    (Phi P_ii) Phi^T, (Phi P_ir) Phi_s^T and its transpose, (Phi_s P_rr) Phi_s^T. Units
+    are the states' (x (B, n), P (B, n, n), q (B, n) per second, dt s); Phi (B, m, m) is
+    the INS blocks' transition, Phi_s (n - m, n - m) the constant one of the others."""
+    # every product as rows of sums of scaled rows (contiguous inner loops); Phi_s's
+    # zeros skipped (identity but for the GNSS shaping filter)
+    B, n = x.shape
+    m = Phi.shape[1]
+    r = n - m
+    A = np.empty((m, n))                         # Phi_ins @ P[:m, :] (rows of ii and ir)
+    S = np.empty((r, r))                         # Phi_static @ P_rr
+    FT = np.empty((m, m))
+    ST = np.ascontiguousarray(Phi_s.T)
+    for b in range(B):
+        Pb, F = P[b], Phi[b]
+        for i in range(m):
+            for j in range(m):
+                FT[j, i] = F[i, j]
+        A[:] = 0.0
+        for i in range(m):
+            for k in range(m):
+                f = F[i, k]
+                for j in range(n):
+                    A[i, j] += f * Pb[k, j]
+        S[:] = 0.0
+        for i in range(r):
+            for k in range(r):
+                f = Phi_s[i, k]
+                if f != 0.0:
+                    for j in range(r):
+                        S[i, j] += f * Pb[m + k, m + j]
+        for i in range(m):
+            for j in range(n):
+                Pb[i, j] = 0.0
+            for k in range(m):
+                a = A[i, k]
+                for j in range(m):
+                    Pb[i, j] += a * FT[k, j]
+            for k in range(r):
+                a = A[i, m + k]
+                for j in range(r):
+                    Pb[i, m + j] += a * ST[k, j]
+            for j in range(r):
+                Pb[m + j, i] = Pb[i, m + j]
+        for i in range(r):
+            for j in range(r):
+                Pb[m + i, m + j] = 0.0
+            for k in range(r):
+                a = S[i, k]
+                for j in range(r):
+                    Pb[m + i, m + j] += a * ST[k, j]
+        for i in range(n):
+            Pb[i, i] += q[b, i] * dt
+        for i in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += F[i, k] * x[b, k]
+            x_new[b, i] = acc
+        for i in range(r):
+            acc = 0.0
+            for k in range(r):
+                acc += Phi_s[i, k] * x[b, m + k]
+            x_new[b, m + i] = acc
 
 
 def symmetrize(P):
@@ -77,7 +136,7 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     PHt = P @ Ht
     S = H @ PHt + R
     S = symmetrize(S)
-    Sinv = np.linalg.inv(S)
+    Sinv = inverse(S)
     nis = np.einsum("bi,bij,bj->b", innov, Sinv, innov)
     accepted = np.isfinite(nis)
     if mask is not None:
@@ -94,17 +153,64 @@ def update(x, P, innov, H, R, gate=None, mask=None, frozen=None):
     KPH = K @ np.swapaxes(PHt, -1, -2)
     P_new = P - KPH - np.swapaxes(KPH, -1, -2) + (K @ S) @ np.swapaxes(K, -1, -2)
     x_new = x + np.einsum("bij,bj->bi", K, innov)
+    if accepted.all():                      # every realization updated (one always is)
+        return x_new, symmetrize(P_new), nis, accepted
     acc = accepted[:, None]
     x = np.where(acc, x_new, x)
     P = np.where(acc[:, :, None], symmetrize(P_new), P)
     return x, P, nis, accepted
 
 
+def inverse(S):
+    """Inverse of the (B, m, m) innovation covariances: by cofactors for m <= 3 (a compiled
+    loop; LAPACK's per-call overhead is most of the cost there), by LAPACK beyond. A
+    singular S gives non-finite elements (its NIS is then not finite: not accepted)."""
+    if S.shape[-1] > 3:
+        return np.linalg.inv(S)
+    out = np.empty(S.shape)
+    _inverse_small(np.ascontiguousarray(S, dtype=float), out)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _inverse_small(S, out):
+    """out[b] = S[b]^-1 for (B, m, m) matrices, m = 1, 2 or 3, by cofactors over the
+    determinant (a singular S[b] gives infinities or NaN); the inverse of S's units."""
+    m = S.shape[-1]
+    for b in range(S.shape[0]):
+        A = S[b]
+        if m == 1:
+            out[b, 0, 0] = 1.0 / A[0, 0]
+        elif m == 2:
+            inv_det = 1.0 / (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])
+            out[b, 0, 0] = A[1, 1] * inv_det
+            out[b, 0, 1] = -A[0, 1] * inv_det
+            out[b, 1, 0] = -A[1, 0] * inv_det
+            out[b, 1, 1] = A[0, 0] * inv_det
+        else:
+            c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+            c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+            c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+            inv_det = 1.0 / (A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02)
+            out[b, 0, 0] = c00 * inv_det
+            out[b, 1, 0] = c01 * inv_det
+            out[b, 2, 0] = c02 * inv_det
+            out[b, 0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv_det
+            out[b, 1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv_det
+            out[b, 2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv_det
+            out[b, 0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv_det
+            out[b, 1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv_det
+            out[b, 2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv_det
+
+
 def guard_covariance(P, rel_floor=1e-9):
     """Realizations of a symmetric P with a non-positive or non-finite diagonal get their
     eigenvalues lifted to ``rel_floor`` times the largest one (in place)."""
     d = np.diagonal(P, axis1=-2, axis2=-1)
-    bad = (d <= 0).any(axis=-1) | ~np.isfinite(d).all(axis=-1)
+    ok = (d > 0.0) & (d < np.inf)                  # positive and finite (NaN is neither)
+    if ok.all():
+        return P
+    bad = ~ok.all(axis=-1)
     if bad.any():
         w, V = np.linalg.eigh(np.nan_to_num(P[bad]))
         floor = rel_floor * np.maximum(w.max(axis=-1, keepdims=True), 1e-30)

@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from . import earth
-from .attitude import cross, quat_to_dcm
+from .attitude import cross, quat_mul4, quat_to_dcm, rotvec_quat4
 
 
 @dataclass
@@ -55,32 +55,22 @@ class NavState:
 
 @njit(cache=True)
 def _cross_into(a0, a1, a2, b0, b1, b2):
+    """Cross product a x b of two 3-vectors given by their components (one frame), as a
+    3-tuple in the product of their units."""
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-
-
-@njit(cache=True)
-def _quat_of_rotvec(p0, p1, p2):
-    a2 = p0 * p0 + p1 * p1 + p2 * p2
-    if a2 < 1e-8:
-        c, k = 1.0 - a2 / 8.0, 0.5 - a2 / 48.0
-    else:
-        a = np.sqrt(a2)
-        c, k = np.cos(a / 2.0), np.sin(a / 2.0) / a
-    return c, k * p0, k * p1, k * p2
-
-
-@njit(cache=True)
-def _qmul(a0, a1, a2, a3, b0, b1, b2, b3):
-    return (a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3,
-            a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
-            a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1,
-            a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0)
 
 
 @njit(cache=True)
 def _mechanize(lat, lon, h, v, q, dth, dv, dt, prev_dth, prev_dv, prev_dpos, prev_dvn,
                has_prev, coning, sculling, dv_sf_out):
-    """One interval for every realization, in place (see the module docstring)."""
+    """One IMU interval of ``dt`` s for every realization b, in place (the module
+    docstring's equations): geodetic lat, lon (rad), h (m), NED velocity v (m/s) and the
+    attitude q (q_nb, body FRD -> NED, scalar first, normalized with a non-negative scalar
+    part) from the body-frame increments dth (rad) and dv (m/s), (B, 3). ``prev_*`` hold
+    the previous interval's increments, (lat, h) change and NED velocity change for the
+    two-sample corrections and the mid-interval extrapolation (read when ``has_prev``,
+    then overwritten); ``dv_sf_out`` (B, 3) receives the interval's specific-force
+    velocity increment in NED (m/s, without gravity and Coriolis)."""
     w_e = earth.OMEGA_IE_RADPS
     for b in range(lat.shape[0]):
         t0, t1, t2 = dth[b, 0], dth[b, 1], dth[b, 2]
@@ -143,10 +133,10 @@ def _mechanize(lat, lon, h, v, q, dth, dv, dt, prev_dth, prev_dv, prev_dpos, pre
         v[b, 2] += dvn2
         prev_dvn[b, 0], prev_dvn[b, 1], prev_dvn[b, 2] = dvn0, dvn1, dvn2
         # q <- q(-zeta) * q * q(phi)
-        a = _quat_of_rotvec(-z0, -z1, -z2)
-        bq = _quat_of_rotvec(phi0, phi1, phi2)
-        m = _qmul(qw, qx, qy, qz, bq[0], bq[1], bq[2], bq[3])
-        r = _qmul(a[0], a[1], a[2], a[3], m[0], m[1], m[2], m[3])
+        a = rotvec_quat4(-z0, -z1, -z2)
+        bq = rotvec_quat4(phi0, phi1, phi2)
+        m = quat_mul4(qw, qx, qy, qz, bq[0], bq[1], bq[2], bq[3])
+        r = quat_mul4(a[0], a[1], a[2], a[3], m[0], m[1], m[2], m[3])
         nrm = np.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2 + r[3] ** 2)
         if r[0] < 0.0:
             nrm = -nrm
@@ -168,7 +158,7 @@ class Strapdown:
         self.coning = coning
         self.sculling = sculling
         self._shape = np.shape(self.state.lat_rad)
-        B = int(np.prod(self._shape))
+        self._B = B = int(np.prod(self._shape))
         self._prev_dth = np.zeros((B, 3))
         self._prev_dv = np.zeros((B, 3))
         self._prev_dpos = np.zeros((B, 2))     # last step's (lat, h) change, for mid-interval
@@ -183,24 +173,41 @@ class Strapdown:
     def step(self, dtheta_b_rad, dv_b_mps, dt_s) -> NavState:
         """Advance the state by one IMU interval of ``dt_s`` seconds with increments
         ``dtheta_b_rad`` (rad) and ``dv_b_mps`` (m/s) in the body frame."""
-        s, shp = self.state, self._shape
-        B = self._prev_dth.shape[0]
-        lat = np.array(s.lat_rad, dtype=float).reshape(B)
-        lon = np.array(s.lon_rad, dtype=float).reshape(B)
-        h = np.array(s.h_m, dtype=float).reshape(B)
-        v = np.array(s.v_n_mps, dtype=float).reshape(B, 3)
-        q = np.array(s.q_nb, dtype=float).reshape(B, 4)
-        dth = np.ascontiguousarray(np.broadcast_to(dtheta_b_rad, shp + (3,)), float).reshape(B, 3)
-        dv = np.ascontiguousarray(np.broadcast_to(dv_b_mps, shp + (3,)), float).reshape(B, 3)
+        s, shp, B = self.state, self._shape, self._B
+        # the new state in new arrays: whoever holds the previous one keeps it unchanged
+        lat, lon, h = _copy(s.lat_rad, (B,)), _copy(s.lon_rad, (B,)), _copy(s.h_m, (B,))
+        v, q = _copy(s.v_n_mps, (B, 3)), _copy(s.q_nb, (B, 4))
+        dth = _per_realization(dtheta_b_rad, shp, B)
+        dv = _per_realization(dv_b_mps, shp, B)
         dv_sf = np.empty((B, 3))
         _mechanize(lat, lon, h, v, q, dth, dv, float(dt_s), self._prev_dth, self._prev_dv,
                    self._prev_dpos, self._prev_dvn, self._has_prev, self.coning,
                    self.sculling, dv_sf)
         self._has_prev = True
-        self.last_dv_sf_n = dv_sf.reshape(shp + (3,))
-        self.state = NavState(lat.reshape(shp), lon.reshape(shp), h.reshape(shp),
-                              v.reshape(shp + (3,)), q.reshape(shp + (4,)))
+        if shp == (B,):                     # a batch (the filter's): the kernel's shapes
+            self.last_dv_sf_n = dv_sf
+            self.state = NavState(lat, lon, h, v, q)
+        else:
+            self.last_dv_sf_n = dv_sf.reshape(shp + (3,))
+            self.state = NavState(lat.reshape(shp), lon.reshape(shp), h.reshape(shp),
+                                  v.reshape(shp + (3,)), q.reshape(shp + (4,)))
         return self.state
+
+
+def _copy(a, shape):
+    """A float copy of ``a`` in ``shape``."""
+    out = np.array(a, dtype=float)
+    return out if out.shape == shape else out.reshape(shape)
+
+
+def _per_realization(vec, shape, B):
+    """A 3-vector, or one per realization of the batch ``shape``, as a contiguous (B, 3)
+    float array (no copy when it is one already)."""
+    a = np.asarray(vec, dtype=float)
+    if a.shape != shape + (3,):
+        a = np.broadcast_to(a, shape + (3,))
+    a = np.ascontiguousarray(a)
+    return a if a.shape == (B, 3) else a.reshape(B, 3)
 
 
 def body_rotation_vector(dtheta_b_rad, dtheta_prev_b_rad=None):
@@ -215,11 +222,15 @@ def body_rotation_vector(dtheta_b_rad, dtheta_prev_b_rad=None):
 def increments_from_rates(omega_b_radps, f_b_mps2, dt_s, omega_prev=None, f_prev=None):
     """Delta-angle (rad) and delta-velocity (m/s) over one interval from rate samples:
     trapezoidal when the previous sample is given, rectangular (sample-and-hold) otherwise."""
-    omega = np.asarray(omega_b_radps, dtype=float)
-    f = np.asarray(f_b_mps2, dtype=float)
-    if omega_prev is None:
-        return omega * dt_s, f * dt_s
-    return 0.5 * (omega + omega_prev) * dt_s, 0.5 * (f + f_prev) * dt_s
+    prev = None if omega_prev is None else np.array((omega_prev, f_prev), dtype=float)
+    inc = _increments(np.array((omega_b_radps, f_b_mps2), dtype=float), prev, dt_s)
+    return inc[0], inc[1]
+
+
+def _increments(rates, prev, dt_s):
+    """Increments over ``dt_s`` of the stacked rates (omega rad/s, f m/s^2), (2, ..., 3):
+    trapezoidal with the previous rates ``prev``, rectangular without."""
+    return rates * dt_s if prev is None else (rates + prev) * (0.5 * dt_s)
 
 
 class RateIntegrator:
@@ -227,15 +238,14 @@ class RateIntegrator:
 
     def __init__(self, trapezoidal: bool = True):
         self.trapezoidal = trapezoidal
-        self._prev = None
+        self._prev = None             # the previous sample's (omega, f), (2, 3)
 
     def reset(self) -> None:
         self._prev = None
 
     def push(self, omega_b_radps, f_b_mps2, dt_s):
         """Increments (dtheta_b_rad, dv_b_mps) over the interval ending at this sample."""
-        prev = self._prev if self.trapezoidal else None
-        out = increments_from_rates(omega_b_radps, f_b_mps2, dt_s,
-                                    *(prev if prev is not None else (None, None)))
-        self._prev = (np.asarray(omega_b_radps, float), np.asarray(f_b_mps2, float))
-        return out
+        rates = np.array((omega_b_radps, f_b_mps2), dtype=float)
+        prev, self._prev = self._prev, rates
+        inc = _increments(rates, prev if self.trapezoidal else None, dt_s)
+        return inc[0], inc[1]

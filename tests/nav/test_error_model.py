@@ -8,7 +8,7 @@ from kns_service.nav import earth
 from kns_service.nav.attitude import attitude_error_psi, quat_mul, quat_to_dcm, rotvec_to_quat
 from kns_service.nav.error_model import ErrorModelConfig, continuous_F, misalignment_matrix
 from kns_service.nav.filter import FilterConfig, NavFilter
-from kns_service.nav.kalman import discretize
+from kns_service.nav.kalman import transition
 from kns_service.nav.state_layout import StateLayout
 from kns_service.nav.strapdown import NavState, Strapdown
 
@@ -65,7 +65,7 @@ def test_F_matches_mechanization_finite_differences(paper_gnss_trajectory, t0):
                 F = continuous_F(LAYOUT, cfg, quat_to_dcm(s.q_nb)[None], dv[k][None] * rate,
                                  dth[k][None] * rate, np.atleast_1d(s.lat_rad),
                                  np.atleast_1d(s.h_m), s.v_n_mps[None])
-                Phi = discretize(F, np.zeros(LAYOUT.n_ins), 1 / rate)[0][0] @ Phi
+                Phi = transition(F, 1 / rate)[0] @ Phi
             sd.step(dth[k] * (1 + sg) + N @ dth[k] + bias_g / rate,
                     dv[k] * (1 + sa) + bias_a / rate, 1 / rate)
         return sd.state, Phi
@@ -169,3 +169,138 @@ def test_levelling_couples_tilt_to_the_accelerometer_bias():
         C_est = euler_to_dcm(np.array([[*level(f_b + d), yaw]]))[0]
         psi = attitude_error_psi(C_est[None], C_true[None])[0]
         assert np.allclose(psi[:2], cross[:, axis] * 0.05, atol=2e-5), (axis, psi, cross)
+
+
+def _dense_F(layout, cfg, C_nb, f_b, w_b, lat, h, v_n):
+    """F built with numpy from the module docstring's equations, block by block: the
+    reference for the compiled fill of continuous_F."""
+    from kns_service.nav.attitude import skew
+    B = C_nb.shape[0]
+    F = np.zeros((B, layout.n_ins, layout.n_ins))
+    f_n = np.einsum("bij,bj->bi", C_nb, f_b)
+    if "dv_h" in layout:
+        F[:, layout["dv_h"], layout["psi"]] = skew(f_n)[:, :2, :]
+        return F
+    r_n, r_e = earth.radii_m(lat)
+    M = np.zeros((B, 3, 3))
+    M[:, 0, 1], M[:, 1, 0], M[:, 2, 1] = 1 / (r_e + h), -1 / (r_n + h), -np.tan(lat) / (r_e + h)
+    w_ie, w_en = earth.omega_ie_n(lat), earth.omega_en_n(lat, h, v_n)
+    dv, psi = layout["dv"], layout["psi"]
+    F[:, dv, psi] = skew(f_n)
+    F[:, dv, dv] = -skew(2 * w_ie + w_en) + skew(v_n) @ M
+    F[:, psi, psi] = -skew(w_ie + w_en)
+    F[:, psi, dv] = M
+    dr = layout["dr"]
+    F[:, dr, dv] = np.eye(3)
+    g_r = earth.gravity_mps2(lat, h) / (np.sqrt(r_n * r_e) + h)
+    F[:, dv, dr] = np.diag([-1.0, -1.0, 2.0]) * g_r[:, None, None]
+    F[:, dv, layout["ba"]] = C_nb
+    F[:, psi, layout["bg"]] = -C_nb
+    F[:, layout["ba"], layout["ba"]] = -np.eye(3) / cfg.accel_bias_tau_s
+    F[:, layout["bg"], layout["bg"]] = -np.eye(3) / cfg.gyro_bias_tau_s
+    F[:, dv, layout["sa"]] = C_nb * f_b[:, None, :]
+    F[:, psi, layout["sg"]] = -C_nb * w_b[:, None, :]
+    J = np.zeros((B, 3, 6))            # d(N w)/d(N_xy, N_xz, N_yx, N_yz, N_zx, N_zy)
+    J[:, 0, 0], J[:, 0, 1], J[:, 1, 2] = w_b[:, 1], w_b[:, 2], w_b[:, 0]
+    J[:, 1, 3], J[:, 2, 4], J[:, 2, 5] = w_b[:, 2], w_b[:, 0], w_b[:, 1]
+    F[:, psi, layout["mg"]] = -C_nb @ J
+    return F
+
+
+@pytest.mark.parametrize("blocks", [LAYOUT.blocks, ("dv_h", "psi", "tau_gnss")])
+def test_compiled_F_matches_its_equations_block_by_block(rng, blocks):
+    layout = StateLayout(blocks)
+    cfg = ErrorModelConfig()
+    B = 5
+    C_nb = quat_to_dcm(rotvec_to_quat(rng.normal(size=(B, 3))))
+    f_b = rng.normal(size=(B, 3)) * [1.0, 1.0, 9.8]
+    w_b = rng.normal(size=(B, 3)) * 0.3
+    lat, h = rng.uniform(-1.2, 1.2, B), rng.uniform(0.0, 3000.0, B)
+    v_n = rng.normal(size=(B, 3)) * 50.0
+    F = continuous_F(layout, cfg, C_nb, f_b, w_b, lat, h, v_n)
+    ref = _dense_F(layout, cfg, C_nb, f_b, w_b, lat, h, v_n)
+    assert np.allclose(F, ref, rtol=1e-12, atol=1e-300)
+    one = continuous_F(layout, cfg, C_nb[:1], f_b[:1], w_b[:1], lat[:1], h[:1], v_n[:1])
+    assert np.array_equal(one, F[:1])                 # one realization = a batch's first
+    drift = ErrorModelConfig(gyro_bias_drift_sigma_radps=1e-7, accel_bias_drift_sigma_mps2=1e-4)
+    if "ba" in layout:
+        F_drift = continuous_F(layout, drift, C_nb, f_b, w_b, lat, h, v_n)
+        assert np.all(F_drift[:, layout["ba"], layout["ba"]] == 0.0)
+        assert np.all(F_drift[:, layout["bg"], layout["bg"]] == 0.0)
+
+
+def test_history_interpolation_matches_np_interp(paper_gnss_trajectory, rng):
+    """history_at/position_at (a compiled bracket-and-blend) against np.interp on the
+    history in time order, inside it and clipped at its ends, for a batch of 3."""
+    from kns_service.nav.filter import ACCEL_BASELINE_S
+    f1, _ = _filter_with_history(paper_gnss_trajectory)
+    s1 = f1.ins.state
+    one = NavState(s1.lat_rad[0], s1.lon_rad[0], s1.h_m[0], s1.v_n_mps[0], s1.q_nb[0])
+    f = NavFilter(FilterConfig(), NavState.broadcast(one, 3), 0.01, t0_s=f1.t_s)
+    tr = paper_gnss_trajectory
+    t, dth, dv = tr.imu_increments(100.0, t_end_s=f1.t_s + 3.5)
+    for k in range(int(round(f1.t_s * 100)), len(dth)):
+        f.propagate(dth[k] + rng.normal(size=(3, 3)) * 1e-5, dv[k], 0.01)
+    ring, ht = f._history()
+    assert np.all(np.diff(ht) > 0)
+    t_q = f.t_s + np.array([-5.0, -1.234, 0.5])         # before, inside, after the history
+
+    def interp(buf, tq):
+        return np.array([[np.interp(tq[b], ht, buf[ring, b, c]) for c in range(buf.shape[2])]
+                         for b in range(3)])
+    v, a, f_n, q = f.history_at(t_q, with_attitude=True)
+    tc = np.clip(t_q, ht[0], ht[-1])
+    assert np.allclose(v, interp(f._hist_v, tc), rtol=1e-13, atol=1e-12)
+    assert np.allclose(f_n, interp(f._hist_f, tc), rtol=1e-13, atol=1e-12)
+    q_ref = interp(f._hist_q, tc)
+    assert np.allclose(q, q_ref / np.linalg.norm(q_ref, axis=-1, keepdims=True), atol=1e-14)
+    lo = np.clip(tc - 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
+    hi = np.clip(tc + 0.5 * ACCEL_BASELINE_S, ht[0], ht[-1])
+    a_ref = (interp(f._hist_v, hi) - interp(f._hist_v, lo)) / (hi - lo)[:, None]
+    assert np.allclose(a, a_ref, rtol=1e-9, atol=1e-9)
+    lat, lon, h = f.position_at(t_q)
+    p_ref = interp(f._hist_p, tc)
+    assert np.allclose(np.stack([lat, lon, h], -1), p_ref, rtol=1e-15, atol=1e-9)
+
+
+def test_compiled_history_entry_and_feedback_match_the_numpy_expressions(paper_gnss_trajectory):
+    """NavFilter's compiled history entry (_record) holds the state just integrated, and
+    its compiled feedback (_feed_back_nav) moves dr, dv, psi into the solution and the
+    history as the plain numpy expressions do (attitude by Rodrigues' DCM, not the
+    quaternion kernels)."""
+    from scipy.spatial.transform import Rotation
+    f, _ = _filter_with_history(paper_gnss_trajectory)
+    L, s = f.layout, f.ins.state
+    i = (f._hist_i - 1) % len(f._hist_t)
+    assert f._hist_t[i] == f.t_s
+    assert np.array_equal(f._hist_v[i], s.v_n_mps)
+    assert np.array_equal(f._hist_f[i], f.ins.last_dv_sf_n / 0.01)
+    assert np.array_equal(f._hist_p[i], np.stack([s.lat_rad, s.lon_rad, s.h_m], -1))
+    assert np.array_equal(f._hist_q[i], s.q_nb)
+    s0 = s.copy()
+    hp0, hv0, hq0 = f._hist_p.copy(), f._hist_v.copy(), f._hist_q.copy()
+    x = np.zeros_like(f.x)
+    dr, dv, psi = np.array([[3.0, -2.0, 1.5]]), np.array([[0.1, -0.2, 0.05]]), np.array(
+        [[1e-3, -2e-3, 0.03]])                       # large enough for the history to follow
+    x[:, L["dr"]], x[:, L["dv"]], x[:, L["psi"]] = dr, dv, psi
+    x[:, L["ba"]] = 1e-3
+    f.x = x.copy()
+    f.feedback()
+    s = f.ins.state
+    r_n, r_e = earth.radii_m(s0.lat_rad)
+    d_lat = dr[:, 0] / (r_n + s0.h_m)
+    d_lon = dr[:, 1] / ((r_e + s0.h_m) * np.cos(s0.lat_rad))
+    assert np.allclose(s.lat_rad, s0.lat_rad - d_lat, rtol=0, atol=1e-15)
+    assert np.allclose(s.lon_rad, s0.lon_rad - d_lon, rtol=0, atol=1e-15)
+    assert np.allclose(s.h_m, s0.h_m + dr[:, 2], rtol=0, atol=1e-9)
+    assert np.allclose(s.v_n_mps, s0.v_n_mps - dv, rtol=0, atol=1e-12)
+    R = Rotation.from_rotvec(psi).as_matrix()                # exp([psi x])
+    assert np.allclose(quat_to_dcm(s.q_nb), R @ quat_to_dcm(s0.q_nb), rtol=0, atol=1e-14)
+    assert s.q_nb[0, 0] >= 0 and abs(np.linalg.norm(s.q_nb) - 1.0) < 1e-15
+    held = np.isfinite(f._hist_t)
+    dp = np.stack([d_lat, d_lon, -dr[:, 2]], -1)[None]
+    assert np.allclose(f._hist_p[held], (hp0 - dp)[held], rtol=0, atol=1e-9)
+    assert np.allclose(f._hist_v[held], (hv0 - dv[None])[held], rtol=0, atol=1e-12)
+    assert np.allclose(quat_to_dcm(f._hist_q[held]), R @ quat_to_dcm(hq0[held]), rtol=0,
+                       atol=1e-14)
+    assert np.allclose(f.est.accel_bias_mps2, 1e-3) and np.all(f.x == 0.0)
