@@ -20,8 +20,8 @@ from ..aiding.rvs_velocity import DopplerConfig
 from ..configschema import param
 from . import earth
 from .consistency import NisMonitor
-from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize_rows, quat_to_dcm,
-                       rotvec_to_quat_rows)
+from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize,
+                       quat_normalize_rows, quat_to_dcm, rotvec_to_quat_rows)
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
 from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
