@@ -21,11 +21,12 @@ from .aiding.zupt import ZuptControl
 from .aiding.rvs_control import RvsControl
 from .aiding.spoofing import SpoofMonitor, independent_aid
 from .aiding.terrain import FlatTerrain, GridTerrain
+from .aiding.yaw_gsf import TiltFilter, YawGsf, YawGsfConfig, yaw_of, yaw_rotation
 from .configschema import param
 from .modes import ModeConfig, ModeController
 from .nav import calibration
 from .nav.alignment import gyrocompass, level
-from .nav.attitude import euler_to_quat, quat_to_euler
+from .nav.attitude import euler_to_quat, quat_mul, quat_normalize, quat_to_dcm, quat_to_euler
 from .nav.earth import G0_MPS2
 from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
@@ -39,6 +40,15 @@ IMU_INTERVAL_TOLERANCE = 0.5    # periods: a timeline advance this far from the 
                                 # own interval replaces it (lost or late samples)
 RECEIVER_SPOOFING_STATES = (2, 3)   # u-blox spoofDetState: spoofing indicated, multiple
 INCONSISTENT_NOTICE_S = 10.0    # fusion s an update stays inconsistent before it is announced
+# this many divergence resets (GnssControl: GNSS rejected in a row with a good fix) within
+# this many fusion s: the position/velocity resets did not help, the attitude is wrong
+REALIGN_DIVERGENCES = 2
+REALIGN_DIVERGENCE_WINDOW_S = 30.0
+# ... and the tilt disagrees with the tilt monitor (an independent tilt filter beside the
+# navigation filter) by more than this many sigmas of the two together: a divergence
+# from anything else (a slow IMU in a manoeuvre, a bad receiver) is not re-aligned
+REALIGN_TILT_SIGMAS = 4.0
+TILT_MONITOR_PERIOD_S = 0.02    # the monitor levels on increments summed to this (CPU: 50 Hz)
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
 INCONSISTENCY_SCALES = {"radar_alt": ("v",), "gnss_pos": ("h", "v")}
@@ -51,9 +61,9 @@ class AlignmentConfig:
     static_s: float = param(30.0, min=1.0, max=600.0, unit="s",
                             doc="stationary levelling window")
     heading_source: str = param("gnss", choices=("config", "gyrocompass", "gnss", "autopilot"),
-                                doc="gnss = in motion, from GNSS velocity at acquisition; "
-                                    "autopilot = the autopilot's yaw (ATTITUDE: its compass) "
-                                    "at the moment of alignment, with "
+                                doc="gnss = in motion, from GNSS velocity (the yaw "
+                                    "estimator); autopilot = the autopilot's yaw (ATTITUDE: "
+                                    "its compass) at the moment of alignment, with "
                                     "autopilot_heading_sigma_deg (from GNSS velocity in "
                                     "motion when there is none)")
     heading_deg: float = param(0.0, min=-360.0, max=360.0, unit="deg",
@@ -67,10 +77,13 @@ class AlignmentConfig:
                                        doc="stationarity: a fresh GNSS fix no faster than this")
     position: tuple[float, float, float] | None = param(
         None, doc="initial [lat_deg, lon_deg, h_m]; default: the first GNSS fix")
-    in_motion: str = param("autopilot", choices=("autopilot", "off"),
-                           doc="a vehicle already moving (e.g. the daemon restarted in "
-                               "flight) aligns at once from the autopilot's attitude "
-                               "(ATTITUDE) and a GNSS fix's position and velocity")
+    in_motion: str = param("autopilot", choices=("autopilot", "own", "off"),
+                           doc="a vehicle already moving: autopilot = aligns at once from "
+                               "the autopilot's attitude (ATTITUDE) and a GNSS fix (e.g. "
+                               "the daemon restarted in flight), without a fresh ATTITUDE "
+                               "as own; own = levelled in motion by the tilt filter, the "
+                               "heading per heading_source (the yaw estimator unless "
+                               "autopilot); off = waits for a stationary window")
     autopilot_tilt_sigma_deg: float = param(2.0, min=0.01, max=90.0, unit="deg",
                                             doc="1-sigma of the autopilot's roll and pitch")
     autopilot_heading_sigma_deg: float = param(5.0, min=0.01, max=180.0, unit="deg",
@@ -78,6 +91,7 @@ class AlignmentConfig:
     reference_max_age_s: float = param(0.5, min=0.0, max=10.0, unit="s",
                                        doc="in-motion alignment: the attitude and the fix "
                                            "at most this old (fusion s)")
+    gsf: YawGsfConfig = param(default_factory=YawGsfConfig)
 
 
 @dataclass(frozen=True)
@@ -197,7 +211,7 @@ class FusionCore:
                          "heading": 0, "heading_fused": 0, "baro": 0, "baro_fused": 0,
                          "zupt": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0,
-                         "spoofing_detections": 0}
+                         "spoofing_detections": 0, "realignments": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
@@ -218,6 +232,17 @@ class FusionCore:
         self._announced: set[str] = set()
         # (fusion time s, severity, text): what the daemon logs and announces
         self.notices: list[tuple[float, str, str]] = []
+        # the in-motion alignment (levelling and the yaw estimator), while it is needed
+        g = cfg.alignment.gsf
+        self._gsf: YawGsf | None = YawGsf(g, TiltFilter(g)) if cfg.alignment.in_motion != "off" else None
+        self._last_speed: tuple[float, float, float] | None = None   # fusion s, m/s, m/s^2
+        self._last_v: tuple[float, np.ndarray] | None = None   # fusion s, NED velocity m/s
+        self._divergences: list[float] = []       # fusion s of the recent divergence resets
+        # the tilt monitor: levelling beside the aligned filter (the re-alignment's check)
+        self._tilt_monitor: TiltFilter | None = None
+        self._monitor_sum = [np.zeros(3), np.zeros(3), 0.0]   # dtheta, dv, dt not yet pushed
+        # where each heading came from: {"t_s", "source", "yaw_deg", "sigma_deg"}
+        self.headings: list[dict] = []
 
     # --- the input gate -------------------------------------------------------------
     def push(self, sample, t_valid_s: float) -> None:
@@ -281,23 +306,26 @@ class FusionCore:
     def _imu_gap(self, gap_s: float) -> bool:
         """Count an IMU gap of ``gap_s`` s; whether it is to be bridged. A bridged gap adds
         to the covariance what holding the rates may have missed, and GNSS is re-acquired
-        (reset) at its next valid fix either way: the INS coasted unobserved."""
+        (reset) at its next valid fix: the INS coasted unobserved. A longer gap may have
+        hidden any rotation: the vehicle is aligned again (:meth:`_realign`)."""
         self.counters["imu_gap"] += 1
         if self.filter is None:
+            self._align = _AlignWindow(restarts=self._align.restarts + 1)
+            return False
+        if gap_s > self.cfg.imu_gap_bridge_s:
+            self._realign(self.t_s, f"IMU gap of {gap_s:.1f} s (bridged up to "
+                                    f"{self.cfg.imu_gap_bridge_s:g} s)")
             return False
         self.gnss.request_reacquire()
-        if gap_s <= self.cfg.imu_gap_bridge_s:
-            self.counters["imu_gap_bridged"] += 1
-            L = self.filter.layout
-            for block, sigma in (("psi", IMU_GAP_RATE_RADPS * gap_s),
-                                 ("dv", IMU_GAP_ACCEL_MPS2 * gap_s),
-                                 ("dv_h", IMU_GAP_ACCEL_MPS2 * gap_s),
-                                 ("dr", 0.5 * IMU_GAP_ACCEL_MPS2 * gap_s ** 2)):
-                if block in L:
-                    self.filter.inflate(block, sigma)
-            return True
-        self.filter.ins.reset_history()
-        return False
+        self.counters["imu_gap_bridged"] += 1
+        L = self.filter.layout
+        for block, sigma in (("psi", IMU_GAP_RATE_RADPS * gap_s),
+                             ("dv", IMU_GAP_ACCEL_MPS2 * gap_s),
+                             ("dv_h", IMU_GAP_ACCEL_MPS2 * gap_s),
+                             ("dr", 0.5 * IMU_GAP_ACCEL_MPS2 * gap_s ** 2)):
+            if block in L:
+                self.filter.inflate(block, sigma)
+        return True
 
     def time_uncertain(self, sigma_t_s: float) -> None:
         """The timeline may be off by ``sigma_t_s`` (s, 1 sigma; after a clock restart):
@@ -337,6 +365,14 @@ class FusionCore:
             dth, dv, dt = dth * (advance_s / dt), dv * (advance_s / dt), advance_s
         self.counters["imu"] += 1
         self._last_omega_b = dth / dt
+        if self._gsf is not None:
+            self._gsf.push_imu(dth, dv, dt, *self._speed_for_levelling(t_s))
+        if self._tilt_monitor is not None and self.filter is not None:
+            acc = self._monitor_sum
+            acc[0], acc[1], acc[2] = acc[0] + dth, acc[1] + dv, acc[2] + dt
+            if acc[2] >= TILT_MONITOR_PERIOD_S - 1e-9:
+                self._tilt_monitor.push(acc[0], acc[1], acc[2], *self._speed_for_levelling(t_s))
+                self._monitor_sum = [np.zeros(3), np.zeros(3), 0.0]
         if self.filter is None:
             self._accumulate_alignment(dth, dv, dt, t_s)
             return
@@ -364,7 +400,7 @@ class FusionCore:
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
-            if a.in_motion == "autopilot" and gnss_moving:       # not on IMU noise alone
+            if a.in_motion != "off" and gnss_moving:       # not on IMU noise alone
                 self._align_in_motion(t_s)
             return
         w = self._align
@@ -372,74 +408,101 @@ class FusionCore:
         w.w_sum += dth
         w.t_sum += dt
         if w.t_sum >= a.static_s and self._position0 is not None:
-            self._start(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
+            self._start_levelled(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
 
-    def _fresh_reference(self, t_s: float) -> AttitudeReference | None:
-        """The autopilot's latest attitude if at most reference_max_age_s old, else None."""
-        ref = self._reference
-        if ref is None or t_s - ref[0] > self.cfg.alignment.reference_max_age_s:
+    def _fresh(self, item, t_s: float):
+        """The sample of a (fusion s, sample) pair at most ``reference_max_age_s`` old."""
+        if item is None or t_s - item[0] > self.cfg.alignment.reference_max_age_s:
             return None
-        return ref[1]
+        return item[1]
 
     def _align_in_motion(self, t_s: float) -> None:
-        """Align at once from the autopilot's attitude and a GNSS fix, both fresh: the
-        vehicle is moving (no stillness to level in)."""
-        r, fix, a = self._fresh_reference(t_s), self._fix, self.cfg.alignment
-        if r is None or fix is None or t_s - fix[0] > a.reference_max_age_s:
-            return
-        f = fix[1]
-        v = f.v_ned_mps
-        self._position0 = (f.lat_rad, f.lon_rad, f.h_m)
-        self._start(None, None, t_s, attitude=(r.roll_rad, r.pitch_rad, r.yaw_rad),
-                    v_n=(v[0], v[1], v[2] or 0.0))
-
-    def _start(self, f_b, w_b, t_s, attitude=None, v_n=(0.0, 0.0, 0.0)) -> None:
-        """Start the filter: levelled at rest from the mean specific force ``f_b`` and rate
-        ``w_b`` (body, m/s^2, rad/s), or in motion from the autopilot's ``attitude``
-        (roll, pitch, yaw rad) and the velocity ``v_n`` (NED, m/s) of a fix."""
+        """Align a moving vehicle (no stillness to level in), at a fresh GNSS fix: from the
+        autopilot's attitude (``in_motion = "autopilot"``, when fresh), else levelled by
+        the tilt filter with the autopilot's yaw (``heading_source = "autopilot"``, when
+        fresh) or the yaw estimator's once it has converged."""
         a = self.cfg.alignment
-        fcfg = self.cfg.filter
-        if attitude is not None:
-            roll, pitch, yaw = attitude
+        ref, fix = self._fresh(self._reference, t_s), self._fresh(self._fix, t_s)
+        if fix is None:
+            return
+        self._position0 = (fix.lat_rad, fix.lon_rad, fix.h_m)    # where it is now
+        v = fix.v_ned_mps
+        v_n = (v[0], v[1], v[2] or 0.0)
+        if ref is not None and a.in_motion == "autopilot":
+            q = euler_to_quat(np.array([ref.roll_rad, ref.pitch_rad, ref.yaw_rad]))
             how = "in motion: the autopilot's attitude, a GNSS fix's position and velocity"
-            heading_unknown = False
-            fcfg = replace(fcfg, initial=replace(
-                fcfg.initial, tilt_rad=np.radians(a.autopilot_tilt_sigma_deg),
-                heading_rad=np.radians(a.autopilot_heading_sigma_deg)))
+            self._start(q, t_s, v_n, np.radians(a.autopilot_tilt_sigma_deg),
+                        np.radians(a.autopilot_heading_sigma_deg), how, "autopilot")
+            return
+        g = self._gsf
+        if g is None or not g.tilt.levelled:
+            return
+        sigma_tilt = np.radians(a.gsf.tilt_sigma_deg)
+        if ref is not None and a.heading_source == "autopilot":
+            q = quat_normalize(quat_mul(yaw_rotation(ref.yaw_rad - yaw_of(g.tilt.q_nb)),
+                                        g.tilt.q_nb))
+            self._start(q, t_s, v_n, sigma_tilt, np.radians(a.autopilot_heading_sigma_deg),
+                        "in motion: levelled by the tilt filter, the autopilot's heading",
+                        "autopilot")
+        elif g.converged():
+            self._start(g.attitude(), t_s, v_n, sigma_tilt, g.yaw()[1],
+                        "in motion: levelled by the tilt filter, heading from the yaw "
+                        "estimator (GNSS velocity)", "yaw estimator")
+
+    def _start_levelled(self, f_b, w_b, t_s) -> None:
+        """Start at rest, levelled from the mean specific force ``f_b`` and rate ``w_b``
+        (body, m/s^2, rad/s) of the stationary window; the heading per heading_source
+        (the autopilot's yaw when fresh; else, like ``gnss``, left to the yaw estimator)."""
+        a = self.cfg.alignment
+        roll, pitch = level(f_b)
+        sigma, source = np.radians(a.heading_sigma_deg), a.heading_source
+        ref = self._fresh(self._reference, t_s)
+        if source == "gyrocompass":
+            yaw, sigma, how = float(gyrocompass(f_b, w_b)), None, "levelled, gyrocompass heading"
+        elif source == "config":
+            yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
+        elif source == "autopilot" and ref is not None:
+            yaw, sigma = ref.yaw_rad, np.radians(a.autopilot_heading_sigma_deg)
+            how = f"levelled, the autopilot's heading {np.degrees(yaw) % 360.0:.1f} deg"
         else:
-            roll, pitch = level(f_b)
-            source, ref = a.heading_source, self._fresh_reference(t_s)
-            if source == "autopilot" and ref is None:
-                source = "gnss"                     # no attitude from it now: in motion
-            sigma = np.pi
-            if source == "gyrocompass":
-                yaw, how, sigma = float(gyrocompass(f_b, w_b)), "levelled, gyrocompass heading", None
-            elif source == "config":
-                yaw, how = np.radians(a.heading_deg), "levelled, configured heading"
-                sigma = np.radians(a.heading_sigma_deg)
-            elif source == "autopilot":
-                yaw = ref.yaw_rad
-                how = f"levelled, the autopilot's heading {np.degrees(yaw) % 360.0:.1f} deg"
-                sigma = np.radians(a.autopilot_heading_sigma_deg)
-            else:
-                yaw, how = 0.0, "levelled, heading from GNSS velocity in motion"
-            if sigma is not None:
-                fcfg = replace(fcfg, initial=replace(fcfg.initial, heading_rad=sigma))
-            heading_unknown = source == "gnss"
+            yaw, sigma, source = 0.0, np.pi, "gnss"
+            how = "levelled, heading from GNSS velocity in motion (the yaw estimator)"
+        q = euler_to_quat(np.array([roll, pitch, yaw]))
+        self._start(q, t_s, (0.0, 0.0, 0.0), None, sigma, how, source, f_b=f_b, w_b=w_b)
+
+    def _start(self, q_nb, t_s, v_n, sigma_tilt, sigma_heading, how: str, heading_source: str,
+               f_b=None, w_b=None) -> None:
+        """Start the filter at attitude ``q_nb`` and velocity ``v_n`` (NED, m/s), the
+        tilt and heading 1-sigma (rad; None: the configured prior, the gyrocompass's)
+        given; ``f_b``/``w_b``: the stationary window's means when levelled at rest.
+        ``heading_source`` ``gnss``: the heading is pending (the yaw estimator's)."""
+        fcfg = self.cfg.filter
+        init = fcfg.initial
+        if sigma_tilt is not None:
+            init = replace(init, tilt_rad=float(sigma_tilt))
+        if sigma_heading is not None:
+            init = replace(init, heading_rad=float(sigma_heading))
+        fcfg = replace(fcfg, initial=init)
         lat, lon, h = self._position0
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
-                        euler_to_quat(np.array([[roll, pitch, yaw]])))
+                        np.asarray(q_nb, float).reshape(1, 4))
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
         if self.prior:
             self.warm_started = calibration.apply(self.filter, self.prior)
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"
-            if "ba" in self.warm_started and attitude is None:   # level on the compensated
-                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])   # accelerometers
+            if "ba" in self.warm_started and f_b is not None:        # level on the
+                roll, pitch = level(f_b - self.filter.est.accel_bias_mps2[0])  # compensated
+                yaw = quat_to_euler(np.asarray(q_nb))[2]                 # accelerometers
                 self.filter.ins.state.q_nb = euler_to_quat(np.array([[roll, pitch, yaw]]))
-        if attitude is None:
+        if f_b is not None:
             self.filter.couple_tilt_to_accel_bias()
+        pending = heading_source == "gnss"
+        # the yaw estimator aligns a pending heading; a known one is checked against the
+        # GNSS track at acquisition as before (GnssControl, gnss_heading_alignment)
         self.spoof = SpoofMonitor(fcfg.spoofing, 1)
-        self.gnss = GnssControl(fcfg, 1, heading_unknown=heading_unknown, monitor=self.spoof)
+        self.gnss = GnssControl(fcfg, 1, heading_unknown=pending,
+                                heading_aligner="external" if pending else "velocity",
+                                monitor=self.spoof)
         self.rvs = RvsControl(fcfg, 1, self.terrain, monitor=self.spoof)
         if "baro_bias" in self.filter.layout and "dr" in self.filter.layout:
             self.baro = BaroControl(fcfg.baro)
@@ -450,7 +513,113 @@ class FusionCore:
         if "wind" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, h)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
+        g = self.cfg.alignment.gsf
+        self._tilt_monitor = TiltFilter(g, self.filter.ins.state.q_nb[0], w_b)
+        if pending:
+            # the yaw estimator on from the levelled attitude and the window's gyro mean
+            self._gsf = YawGsf(g, TiltFilter(g, self.filter.ins.state.q_nb[0], w_b))
+        else:
+            self._gsf = None
+            self._heading_set(t_s, heading_source, sigma_heading)
         self.modes.aligned(t_s, how)
+
+    def _heading_set(self, t_s: float, source: str, sigma_rad) -> None:
+        """Record where the heading came from, when, its value and sigma (deg)."""
+        yaw = float(np.degrees(quat_to_euler(self.filter.ins.state.q_nb[0])[2]))
+        self.headings.append({"t_s": t_s, "source": source, "yaw_deg": yaw,
+                              "sigma_deg": None if sigma_rad is None
+                              else float(np.degrees(sigma_rad))})
+
+    def _heading_from_estimator(self, t_s: float) -> None:
+        """The yaw estimator converged while the levelled filter waits for its heading:
+        the solution is turned about the down axis to the estimate, the heading variance
+        set to the estimator's, and GNSS fused again after a reset to the next fix."""
+        f, g = self.filter, self._gsf
+        psi, sigma = g.yaw()
+        f.turn_heading(np.array([psi - yaw_of(f.ins.state.q_nb[0])]))
+        every = np.ones(1, bool)
+        if "psi" in f.layout:
+            f.reset_states("psi", 2, sigma, every)
+        if "tau_gnss" in f.layout:            # what it learnt with a wrong heading is not
+            tau_s, sigma_s = f.tau_gnss_prior  # to be trusted
+            f.est.tau_gnss_s[:] = tau_s
+            f.reset_states("tau_gnss", 0, sigma_s, every)
+        self.gnss.heading_aligned()
+        self._gsf = None
+        self._heading_set(t_s, "yaw estimator", sigma)
+        self.notices.append((t_s, "info", (
+            f"heading aligned in motion by the yaw estimator: {np.degrees(psi) % 360:.0f} "
+            f"deg, sigma {np.degrees(sigma):.1f} deg")))
+
+    def _tilt_disagreement(self) -> tuple[float, float]:
+        """(angle between the filter's and the tilt monitor's down axes, its 1-sigma), rad:
+        the sigma of the two together (the filter's tilt covariance, the monitor's
+        configured tilt_sigma_deg)."""
+        f, mon = self.filter, self._tilt_monitor
+        if mon is None:
+            return 0.0, np.inf
+        d_f = quat_to_dcm(f.ins.state.q_nb[0])[2]
+        d_m = quat_to_dcm(mon.q_nb)[2]
+        angle = float(np.arccos(np.clip(d_f @ d_m, -1.0, 1.0)))
+        var_f = 0.0
+        if "psi" in f.layout:
+            i = f.layout["psi"].start
+            var_f = float(f.P[0, i, i] + f.P[0, i + 1, i + 1])
+        return angle, float(np.sqrt(var_f + np.radians(self.cfg.alignment.gsf.tilt_sigma_deg) ** 2))
+
+    def _realign(self, t_s: float, why: str, keep_tilt: bool = False) -> None:
+        """The attitude can no longer be trusted: the filter is dropped and the vehicle
+        aligned again by the same machinery as at the start (levelled at rest, or in
+        motion; the start's prior calibration, not what the filter learnt: whatever
+        upset the attitude may have upset its sensor estimates too); the discontinuity
+        is counted in ``reset_counter`` and announced. ``keep_tilt``: the tilt monitor saw
+        every IMU sample (no gap) and disagrees with the filter: its levelling is kept."""
+        self.counters["realignments"] += 1
+        self.reset_counter += 1
+        self.filter = self.gnss = self.rvs = self.drag = None
+        self._align = _AlignWindow()
+        self._position0 = None           # where it is now: the next fix's (not the first)
+        g = self.cfg.alignment.gsf
+        mon, self._tilt_monitor = self._tilt_monitor, None
+        self._gsf = YawGsf(g, mon if keep_tilt and mon is not None and mon.levelled
+                           else TiltFilter(g))
+        self._divergences.clear()
+        self._gnss_suspect = False
+        self._inconsistent_since.clear()
+        self._announced.clear()
+        self.modes.realigning(t_s, why)
+        self.notices.append((t_s, "warning", f"attitude re-initialised: {why}; aligning again"))
+
+    def _speed_for_levelling(self, t_s: float) -> tuple[float | None, float]:
+        """(GNSS speed m/s, its rate m/s^2) for the tilt filter's forward-motion model
+        while a fix is fresh; (None, 0) otherwise."""
+        last = self._last_speed
+        if last is None or t_s - last[0] > 2.0 * self.cfg.alignment.reference_max_age_s:
+            return None, 0.0
+        return last[1], last[2]
+
+    def _gsf_velocity(self, fix: GnssFix, t_s: float) -> None:
+        """A valid fix for the in-motion alignment: its speed for the tilt filter; its
+        horizontal velocity for the yaw estimator, with the receiver's sigma (or the
+        configured one) and what the velocity's latency hides at the current
+        acceleration; then the heading, once the estimator has converged, for a filter
+        that waits for it."""
+        v = np.array([fix.v_ned_mps[0], fix.v_ned_mps[1], fix.v_ned_mps[2] or 0.0])
+        speed = float(np.linalg.norm(v))
+        accel_h, dspeed = 0.0, 0.0
+        last = self._last_v
+        if last is not None and 0.0 < t_s - last[0] <= 1.0:
+            accel_h = float(np.hypot(*(v[:2] - last[1][:2]))) / (t_s - last[0])
+            dspeed = (speed - float(np.linalg.norm(last[1]))) / (t_s - last[0])
+        self._last_v = (t_s, v)
+        self._last_speed = (t_s, speed, dspeed)
+        if self._gsf is None:
+            return
+        fcfg = self.cfg.filter
+        sigma = fix.sigma_vel_mps if fix.sigma_vel_mps else fcfg.gnss_vel_sigma_mps
+        self._gsf.push_velocity(v[:2], float(np.hypot(sigma, accel_h * fcfg.gnss_vel_latency_s)))
+        if self.filter is not None and self.gnss.heading_pending[0] and self._gsf.converged():
+            self._heading_from_estimator(t_s)
 
     def _push_gnss(self, fix: GnssFix, t_s: float) -> None:
         self.counters["gnss"] += 1
@@ -460,6 +629,7 @@ class FusionCore:
             return
         if self._position0 is None:
             self._position0 = (fix.lat_rad, fix.lon_rad, fix.h_m)
+        self._gsf_velocity(fix, t_s)
         if self.filter is None:
             self.counters["gnss_before_align"] += 1
             self._fix = (t_s, fix)
@@ -486,6 +656,18 @@ class FusionCore:
             self.reset_counter += 1                  # position/velocity step: a discontinuity
             self._last_gnss_resets = resets
         if g.divergence_resets[0] != diverged:
+            self._divergences = [t for t in self._divergences
+                                 if t_s - t <= REALIGN_DIVERGENCE_WINDOW_S] + [t_s]
+            angle, sigma = self._tilt_disagreement()
+            if (len(self._divergences) >= REALIGN_DIVERGENCES
+                    and angle > REALIGN_TILT_SIGMAS * sigma):
+                self._realign(t_s, (
+                    f"attitude inconsistent: {len(self._divergences)} resets to GNSS within "
+                    f"{REALIGN_DIVERGENCE_WINDOW_S:g} s, each after {g.reacquire_after} good "
+                    f"fixes in a row outside the innovation gate, and the tilt "
+                    f"{np.degrees(angle):.0f} deg off the tilt monitor's (sigma "
+                    f"{np.degrees(sigma):.1f} deg)"), keep_tilt=True)
+                return
             self.notices.append((t_s, "warning", (
                 f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
                 f"innovation gate with a good fix, no independent aid; reset to GNSS")))

@@ -27,12 +27,13 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from drivers.logs import LogData, ReferenceSeries
-from drivers.samples import GnssFix, ImuSample, RadarAltitude
+from drivers.samples import AttitudeReference, GnssFix, ImuSample, RadarAltitude
 
 from .config import imu_profile_names as profile_names  # noqa: F401 - kns replay --help
 from .config import with_imu_profile
@@ -45,6 +46,7 @@ from .nav.strapdown import NavState, RateIntegrator, Strapdown
 DEFAULT_PROFILE = "consumer-mems"
 HEADING_CHOICES = ("autopilot", "config", "gnss", "gyrocompass")
 VEHICLE_CHOICES = ("auto", "multirotor", "other")
+TRACE_GAP_S = 3.0     # s: no KNS solution between trace samples further apart (re-alignment)
 
 
 # --- configuration -----------------------------------------------------------------------
@@ -128,21 +130,6 @@ def measured_rate_hz(times_s: np.ndarray) -> float:
     return float(1.0 / np.median(dt)) if len(dt) else float("nan")
 
 
-def _circular_mean_rad(a: np.ndarray) -> float:
-    return float(np.arctan2(np.mean(np.sin(a)), np.mean(np.cos(a))))
-
-
-def _alignment_time_estimate(log: LogData, static_s: float, options: ReplayOptions) -> float:
-    """When FusionCore will align, on the log's timeline: ``static_s`` after the start of
-    the replayed part, or at the first valid GNSS fix if that comes later (the core needs
-    an initial position)."""
-    t0 = log.span_s()[0]
-    start = t0 + (options.window_s[0] if options.window_s else 0.0)
-    gnss = [log.time_s(s) for s in log.samples if isinstance(s, GnssFix) and s.valid
-            and log.time_s(s) >= start and (options.gnss_source in (None, s.source))]
-    return max(start + static_s, gnss[0] if gnss else -np.inf)
-
-
 _IMU_RATE_RANGE_HZ = next((f.metadata["min"], f.metadata["max"])     # the schema's range
                           for f in fields(FusionConfig) if f.name == "imu_rate_hz")
 
@@ -151,8 +138,10 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
                    options: ReplayOptions) -> tuple[FusionConfig, dict]:
     """The FusionConfig the log is replayed with: ``imu_rate_hz`` set to the log's rate
     (within the schema's 10..2000 Hz) and the heading source per ``options.heading`` (for
-    ``autopilot``: the circular mean of the autopilot's yaw over the ``alignment.static_s``
-    before the expected alignment time); with a note of what was set."""
+    ``autopilot``: the autopilot's yaw at the moment the core aligns, from the log's
+    attitude records given to the core as :class:`AttitudeReference` samples, which it uses
+    as a compass only: its tilt is its own, also in motion); the tilt filter's
+    forward-motion model off for multirotors; with a note of what was set."""
     rate = (float(np.clip(imu_rate_hz, *_IMU_RATE_RANGE_HZ)) if np.isfinite(imu_rate_hz)
             else cfg.imu_rate_hz)
     note = {"imu_rate_hz": rate, "heading": options.heading}
@@ -160,16 +149,11 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     if options.heading == "autopilot":
         att = log.reference.get("autopilot_attitude")
         if att is None or len(att) == 0:
-            note["heading"] = "config (the log has no autopilot attitude)"
+            note["heading"] = "gnss (the log has no autopilot attitude)"
+            align = replace(align, heading_source="gnss")
         else:
-            t_ref = _alignment_time_estimate(log, align.static_s, options)
-            sel = (att.t_s >= t_ref - align.static_s) & (att.t_s <= t_ref)
-            near = min(int(np.searchsorted(att.t_s, t_ref)), len(att) - 1)
-            yaw = att["yaw_rad"][sel] if sel.any() else att["yaw_rad"][near:near + 1]
-            heading_deg = math.degrees(_circular_mean_rad(yaw))
-            align = replace(align, heading_source="config", heading_deg=heading_deg)
-            note["heading_deg"] = heading_deg
-            note["heading_from_s"] = t_ref - log.span_s()[0]
+            align = replace(align, heading_source="autopilot", in_motion=(
+                "own" if align.in_motion == "autopilot" else align.in_motion))
     elif options.heading in ("gnss", "gyrocompass"):
         align = replace(align, heading_source=options.heading)
     elif options.heading != "config":
@@ -177,13 +161,30 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     if options.vehicle not in VEHICLE_CHOICES:
         raise ValueError(f"vehicle {options.vehicle!r}: expected one of {VEHICLE_CHOICES}")
     fcfg = cfg.filter
+    vehicle = log.meta.get("vehicle") if options.vehicle == "auto" else options.vehicle
     drag = {"multirotor": True, "other": False}.get(
         options.vehicle, fcfg.drag.enabled or log.meta.get("vehicle") == "multirotor")
     drag = drag and fcfg.mode == "full"
-    note["vehicle"] = log.meta.get("vehicle") if options.vehicle == "auto" else options.vehicle
+    note["vehicle"] = vehicle
     note["rotor_drag"] = drag
+    if vehicle == "multirotor":            # a multirotor need not move along its nose
+        align = replace(align, gsf=replace(align.gsf, forward_motion=False))
     fcfg = replace(fcfg, drag=replace(fcfg.drag, enabled=drag))
     return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note
+
+
+def attitude_samples(log: LogData) -> list[tuple[float, AttitudeReference]]:
+    """``(t_s, sample)`` of the autopilot's attitude records (of the IMU frame), the
+    compass the core takes its heading from with ``--heading autopilot``."""
+    att = log.reference.get("autopilot_attitude")
+    if att is None:
+        return []
+    e = autopilot_euler_imu_frame(att)
+    src = f"log/{att.source}"
+    return [(float(t), AttitudeReference(t_device_s=float(t), t_rx_s=float(t), source=src,
+                                         roll_rad=float(r), pitch_rad=float(p),
+                                         yaw_rad=float(y)))
+            for t, (r, p, y) in zip(att.t_s, e) if np.isfinite([r, p, y]).all()]
 
 
 # --- the replay ---------------------------------------------------------------------------
@@ -246,6 +247,7 @@ class OutageResult:
     kns_max_h_m: float = float("nan")
     dr_max_h_m: float = float("nan")
     start_error_h_m: float = float("nan")
+    kns_sigma_h_m: float = float("nan")
     started: bool = False
     curve: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
@@ -255,7 +257,10 @@ class OutageResult:
                 "started": self.started, "t_eval_s": self.t_eval_s,
                 "kns_drift_h_m": self.kns_drift_h_m, "dr_drift_h_m": self.dr_drift_h_m,
                 "kns_max_h_m": self.kns_max_h_m, "dr_max_h_m": self.dr_max_h_m,
-                "start_error_h_m": self.start_error_h_m, "dr_over_kns": ratio}
+                "start_error_h_m": self.start_error_h_m, "dr_over_kns": ratio,
+                "kns_sigma_h_m": self.kns_sigma_h_m,
+                "kns_error_over_sigma": self.kns_drift_h_m / self.kns_sigma_h_m
+                if self.kns_sigma_h_m > 0 else float("nan")}
 
 
 class _DeadReckoning:
@@ -309,6 +314,10 @@ class ReplayResult:
     dr_baselines: list = field(default_factory=list)
     window_s: tuple[float, float] | None = None
     summary: dict = field(default_factory=dict)
+    headings: list = field(default_factory=list)       # FusionCore.headings, t_s from log start
+    notices: list = field(default_factory=list)        # (t_s from log start, severity, text)
+    imu_gaps: list = field(default_factory=list)       # (t_s from log start, length s)
+    ended_unaligned_s: float | None = None              # re-aligning since (log s) at the end
 
 
 _IMU_PREFERENCE = ("HIGHRES_IMU", "SCALED_IMU", "RAW_IMU")   # calibrated before raw
@@ -332,11 +341,13 @@ def _pick(counts: dict[str, int], wanted: str | None, kind: str) -> str | None:
     return next(iter(counts), None)
 
 
-def input_stream(log: LogData, imu_src: str, gnss_src: str | None, gnss_delay_s: float):
+def input_stream(log: LogData, imu_src: str, gnss_src: str | None, gnss_delay_s: float,
+                 attitude: bool = False):
     """``(t_valid_s, sample)`` of the samples KNS is given, in valid-time order: the IMU
-    and GNSS sources chosen, and radar altitudes; a GNSS fix is valid ``gnss_delay_s``
-    before its log time (the receiver's fix-to-message delay)."""
-    items = []
+    and GNSS sources chosen, and radar altitudes (with ``attitude`` the autopilot's
+    attitude too); a GNSS fix is valid ``gnss_delay_s`` before its log time (the
+    receiver's fix-to-message delay)."""
+    items = attitude_samples(log) if attitude else []
     for s in log.samples:
         if isinstance(s, GnssFix):
             if s.source == gnss_src:
@@ -375,10 +386,16 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
     dr: list[_DeadReckoning | None] = [None] * len(outages)
     trace = Trace()
     lo, hi = options.window_s or (-np.inf, np.inf)
-    for t, s in input_stream(log, imu_src, gnss_src, options.gnss_delay_s):
+    attitude = cfg.alignment.heading_source == "autopilot"
+    gaps, t_imu_prev = [], None
+    for t, s in input_stream(log, imu_src, gnss_src, options.gnss_delay_s, attitude):
         rel = t - t0
         if not lo <= rel <= hi:
             continue
+        if isinstance(s, ImuSample):
+            if t_imu_prev is not None and rel - t_imu_prev > max_dt_s:
+                gaps.append((t_imu_prev, rel - t_imu_prev))
+            t_imu_prev = rel
         active = [k for k, o in enumerate(options.outages) if o.contains(rel)]
         if isinstance(s, GnssFix) and active:
             continue                                  # withheld from KNS
@@ -406,20 +423,32 @@ def replay_log(log: LogData, cfg: FusionConfig, options: ReplayOptions = ReplayO
                           | _filter_counters(core),
                           [(t.t_s - t0, t.old, t.new, t.reason) for t in core.modes.transitions],
                           comparisons, dr, options.window_s)
+    result.headings = [dict(h, t_s=h["t_s"] - t0) for h in core.headings]
+    result.notices = [(t - t0, sev, text) for t, sev, text in core.notices]
+    result.imu_gaps = gaps
+    if core.filter is None:                # re-aligning when the log ended
+        result.ended_unaligned_s = next((t.t_s - t0 for t in reversed(core.modes.transitions)
+                                         if t.new == "align"), None)
     result.summary = summarize(result, imu_t)
     return result
 
 
 # --- comparison ---------------------------------------------------------------------------
-def _interp(t_query, t, y):
-    """Linear interpolation of the rows of ``y`` at ``t_query``; NaN outside ``t``."""
+def _interp(t_query, t, y, max_gap_s: float = np.inf):
+    """Linear interpolation of the rows of ``y`` at ``t_query``; NaN outside ``t`` and
+    between samples more than ``max_gap_s`` apart (a gap is not bridged)."""
     y = np.asarray(y, float)
     if len(t) == 0:
         return np.full((len(t_query),) + y.shape[1:], np.nan)
     if y.ndim == 1:
-        return np.interp(t_query, t, y, left=np.nan, right=np.nan)
-    return np.stack([np.interp(t_query, t, y[:, k], left=np.nan, right=np.nan)
-                     for k in range(y.shape[1])], axis=-1)
+        out = np.interp(t_query, t, y, left=np.nan, right=np.nan)
+    else:
+        out = np.stack([np.interp(t_query, t, y[:, k], left=np.nan, right=np.nan)
+                        for k in range(y.shape[1])], axis=-1)
+    if np.isfinite(max_gap_s) and len(t) > 1:
+        j = np.clip(np.searchsorted(t, t_query), 1, len(t) - 1)
+        out[(t[j] - t[j - 1]) > max_gap_s] = np.nan
+    return out
 
 
 def _horizontal_m(lat_a, lon_a, lat_b, lon_b, h_b):
@@ -448,6 +477,7 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
     tt = trace.t_s
     if len(tt) == 0:
         return out
+    _interp_kns = partial(_interp, t=tt, max_gap_s=TRACE_GAP_S)   # no solution in a gap
     lat, lon, h = trace.lat_rad, trace.lon_rad, trace.h_m
     mode_gnss = np.array([m == "gnss" for m in trace.mode])
     first_gnss = tt[np.argmax(mode_gnss)] if mode_gnss.any() else np.inf
@@ -462,15 +492,15 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
     g = log.reference.get("gps")
     if g is not None and len(g):
         tg = g.t_s - t0 - options.gnss_delay_s          # GPS at its valid time
-        k_lat, k_lon, k_h = (_interp(tg, tt, a) for a in (lat, lon, h))
+        k_lat, k_lon, k_h = (_interp_kns(tg, y=a) for a in (lat, lon, h))
         d_ne = _horizontal_m(k_lat, k_lon, g["lat_rad"], g["lon_rad"], g["h_m"])
-        k_v = _interp(tg, tt, trace.v_n_mps)
+        k_v = _interp_kns(tg, y=trace.v_n_mps)
         g_v = np.stack([g["v_n_mps"], g["v_e_mps"], g["v_d_mps"]], axis=-1)
         in_outage = np.zeros(len(tg), bool)
         for o in options.outages:
             in_outage |= o.contains(tg)
         out["gps"] = {"t_s": tg, "d_ned_m": np.column_stack([d_ne, k_h - g["h_m"]]),
-                      "d_v_ned_mps": k_v - g_v, "sigma_ned_m": _interp(tg, tt, trace.sigma_ned_m),
+                      "d_v_ned_mps": k_v - g_v, "sigma_ned_m": _interp_kns(tg, y=trace.sigma_ned_m),
                       "in_outage": in_outage, "settled": settled(tg)}
         for res, base in zip(outages, dr):
             o = res.outage
@@ -492,6 +522,8 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
             last = np.nonzero(ok)[0][-1]
             res.t_eval_s = float(ti[last])
             res.kns_drift_h_m = float(kns_h[last])
+            sig = out["gps"]["sigma_ned_m"][inside[last]]
+            res.kns_sigma_h_m = float(np.hypot(sig[0], sig[1]))   # as ODOMETRY reports it
             res.dr_drift_h_m = float(dr_h[last])
             res.kns_max_h_m = float(np.max(kns_h[ok]))
             res.dr_max_h_m = float(np.max(dr_h[ok]))
@@ -502,9 +534,11 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         ta = att.t_s - t0
         e_ap = autopilot_euler_imu_frame(att)
         e_k = trace.euler_rad.copy()
+        e_k[:, 0] = np.unwrap(e_k[:, 0])                  # roll and yaw pass +-180 deg
         e_k[:, 2] = np.unwrap(e_k[:, 2])
-        k_e = _interp(ta, tt, e_k)
+        k_e = _interp_kns(ta, y=e_k)
         d_e = k_e - e_ap
+        d_e[:, 0] = wrap_pi(d_e[:, 0])
         d_e[:, 2] = wrap_pi(d_e[:, 2])
         # tilt: angle between the two estimates of the down direction in the body frame
         # (the bottom rows of C_nb; independent of heading, defined at any attitude)
@@ -515,14 +549,14 @@ def compare(trace: Trace, log: LogData, t0: float, options: ReplayOptions,
         if vel is not None and len(vel):
             v_ap = np.stack([_interp(ta, vel.t_s - t0, vel[c])
                              for c in ("v_n_mps", "v_e_mps", "v_d_mps")], axis=-1)
-            d["d_v_ned_mps"] = _interp(ta, tt, trace.v_n_mps) - v_ap
+            d["d_v_ned_mps"] = _interp_kns(ta, y=trace.v_n_mps) - v_ap
         pos = log.reference.get("autopilot_position")
         if pos is not None and len(pos):
             p_lat = _interp(ta, pos.t_s - t0, pos["lat_rad"])
             p_lon = _interp(ta, pos.t_s - t0, pos["lon_rad"])
             p_h = _interp(ta, pos.t_s - t0, pos["h_m"])
-            d_ne = _horizontal_m(_interp(ta, tt, lat), _interp(ta, tt, lon), p_lat, p_lon, p_h)
-            d["d_ned_m"] = np.column_stack([d_ne, _interp(ta, tt, h) - p_h])
+            d_ne = _horizontal_m(_interp_kns(ta, y=lat), _interp_kns(ta, y=lon), p_lat, p_lon, p_h)
+            d["d_ned_m"] = np.column_stack([d_ne, _interp_kns(ta, y=h) - p_h])
         out["autopilot"] = d
     return out
 
@@ -539,6 +573,45 @@ def _stats(x) -> dict:
 
 
 _REACHED_END_S = 1.0   # the solution reached the end: within this of the last IMU sample, s
+# below this IMU rate a warning: between samples a manoeuvring vehicle turns by degrees
+# (a copter's 100-200 deg/s, a plane's roll-in) that the mechanization cannot resolve
+MIN_IMU_RATE_HZ = 20.0
+
+
+def warnings_and_failures(r: ReplayResult, imu_rate_hz: float) -> tuple[list[str], list[str]]:
+    """What the replay warns about (gaps, a slow IMU, where the heading came from and
+    when, time corrections, the core's warnings) and why it failed (ended unaligned)."""
+    warnings, failures = [], []
+    if r.imu_gaps:
+        t, dt = max(r.imu_gaps, key=lambda g: g[1])
+        c = r.fusion_counters
+        warnings.append(
+            f"{len(r.imu_gaps)} IMU gap(s), the longest {dt:.1f} s at {t:.1f} s; "
+            f"{c.get('imu_gap_bridged', 0)} bridged, {c.get('realignments', 0)} re-alignment(s)")
+    if np.isfinite(imu_rate_hz) and imu_rate_hz < MIN_IMU_RATE_HZ:
+        warnings.append(f"IMU at {imu_rate_hz:.1f} Hz, below {MIN_IMU_RATE_HZ:g} Hz: "
+                        "too slow for a manoeuvring vehicle's attitude (coning, turns "
+                        "between samples); expect large errors in manoeuvres")
+    for h in r.headings:
+        sigma = f" +- {h['sigma_deg']:.1f} deg" if h.get("sigma_deg") is not None else ""
+        warnings.append(f"heading from {h['source']} at {h['t_s']:.1f} s: "
+                        f"{h['yaw_deg'] % 360.0:.1f} deg{sigma}")
+    c = r.fusion_counters
+    if c.get("imu_interval_fixed"):
+        warnings.append(f"{c['imu_interval_fixed']} IMU sample(s) whose interval disagreed "
+                        "with the timeline: integrated over the timeline's advance")
+    if c.get("time_uncertain"):
+        warnings.append(f"the timeline was uncertain {c['time_uncertain']} time(s) (clock restart)")
+    if r.log.format == "tlog":
+        warnings.append("timeline: the telemetry's receive times (the link's jitter and "
+                        "latency are in every sample's time)")
+    for t, sev, text in r.notices:
+        if sev in ("warning", "critical"):
+            warnings.append(f"{t:.1f} s: {text}")
+    if r.ended_unaligned_s is not None:
+        failures.append(f"the log ended unaligned: re-aligning since {r.ended_unaligned_s:.1f} s "
+                        "(no solution at the end)")
+    return warnings, failures
 
 
 def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
@@ -558,6 +631,8 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
         "mode_transitions": [{"t_s": t, "from": o, "to": n, "reason": why}
                              for t, o, n, why in r.transitions],
         "fusion_counters": r.fusion_counters, "log_counters": log.counters.as_dict(),
+        "headings": r.headings,
+        "imu_gaps": [{"t_s": t, "length_s": dt} for t, dt in r.imu_gaps],
         "references": {k: {"source": v.source, "records": len(v)}
                        for k, v in log.reference.items()},
     }
@@ -587,8 +662,11 @@ def summarize(r: ReplayResult, imu_t: np.ndarray) -> dict:
             dp = a["d_ned_m"][m]
             ap["horizontal_m"] = _stats(np.hypot(dp[:, 0], dp[:, 1]))
             ap["down_m"] = _stats(dp[:, 2])
+        every = np.isfinite(a["tilt_rad"])          # wherever KNS has a solution
+        ap["tilt_all_deg"] = _stats(np.degrees(a["tilt_rad"][every]))
         s["vs_autopilot"] = ap
     s["gnss_outages"] = [o.as_dict() for o in r.outages]
+    s["warnings"], s["failures"] = warnings_and_failures(r, s["imu_rate_hz"])
     return s
 
 
@@ -736,6 +814,29 @@ def _difference_axis(ax, settled, floor: float, ylabel: str) -> None:
     ax.grid(alpha=0.3)
 
 
+def _broken(t, y, max_gap_s: float = TRACE_GAP_S, wrap: float | None = None):
+    """``(t, y)`` with NaN rows inserted where the samples are more than ``max_gap_s``
+    apart (a gap is drawn as a gap) and, with ``wrap`` (e.g. 180 deg), where ``y`` jumps by
+    more than ``wrap`` between samples (a +-180 deg wrap is not a vertical line)."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    if len(t) < 2:
+        return t, y
+    brk = np.diff(t) > max_gap_s
+    if wrap is not None:
+        jump = np.abs(np.diff(y, axis=0)) > wrap
+        brk |= jump if jump.ndim == 1 else jump.any(axis=1)
+    idx = np.nonzero(brk)[0] + 1
+    return (np.insert(t, idx, np.nan),
+            np.insert(y, idx, np.nan, axis=0))
+
+
+def _limits_of(*xs) -> tuple[float, float] | None:
+    """Smallest and largest finite values over the arrays ``xs``; None when none."""
+    v = np.concatenate([np.ravel(np.asarray(x, float)) for x in xs if len(x)] or [np.zeros(0)])
+    v = v[np.isfinite(v)]
+    return (float(v.min()), float(v.max())) if len(v) else None
+
+
 def write_plots(r: ReplayResult, out: Path) -> list[Path]:
     """PNG plots: ``track.png`` (north/east, m, of KNS, GPS, the autopilot and the outage
     baselines), ``position_vs_gps.png`` (KNS minus GPS, NED m, with the KNS 2-sigma band),
@@ -757,14 +858,20 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         fig, (ax,) = _figure(1, 5.0)
         n, e = ne(g["lat_rad"], g["lon_rad"])
         ax.plot(e, n, ".", ms=2, color="0.5", label="GPS")
+        drawn_n, drawn_e = [n], [e]                 # the axes hold every track drawn
         pos = log.reference.get("autopilot_position")
         if pos is not None and len(pos):
             pn, pe = ne(pos["lat_rad"], pos["lon_rad"])
             ax.plot(pe, pn, "-", lw=0.8, color="tab:blue", label=f"autopilot ({pos.source})")
+            drawn_n.append(pn)
+            drawn_e.append(pe)
         kn, ke = ne(tr.lat_rad, tr.lon_rad)
         jump = np.concatenate([[False], np.diff(tr.reset_counter) != 0])   # no line over resets
-        kn_aided = np.where(tr.gnss_withheld | jump, np.nan, kn)
+        gap = np.concatenate([[False], np.diff(tr.t_s) > TRACE_GAP_S])     # nor over gaps
+        kn_aided = np.where(tr.gnss_withheld | jump | gap, np.nan, kn)
         ax.plot(ke, kn_aided, "-", lw=0.9, color="tab:red", label="KNS")
+        drawn_n.append(kn)
+        drawn_e.append(ke)
         for k, (o, base) in enumerate(zip(r.outages, r.dr_baselines)):
             if base is None or len(base.t_s) < 2:
                 continue
@@ -773,8 +880,11 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
                     label="KNS, GNSS withheld" if k == 0 else None)
             bn, be = ne(np.array(base.lat_rad), np.array(base.lon_rad))
             ax.plot(be, bn, "--", lw=1.0, color="k", label="dead reckoning" if k == 0 else None)
-        span = max(np.ptp(n), np.ptp(e), 10.0)
-        cn, ce = 0.5 * (n.max() + n.min()), 0.5 * (e.max() + e.min())
+            drawn_n.append(bn)
+            drawn_e.append(be)
+        (n_lo, n_hi), (e_lo, e_hi) = _limits_of(*drawn_n), _limits_of(*drawn_e)
+        span = max(n_hi - n_lo, e_hi - e_lo, 10.0)
+        cn, ce = 0.5 * (n_hi + n_lo), 0.5 * (e_hi + e_lo)
         ax.set_xlim(ce - 0.65 * span, ce + 0.65 * span)
         ax.set_ylim(cn - 0.65 * span, cn + 0.65 * span)
         ax.set_aspect("equal", adjustable="box")
@@ -791,10 +901,17 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
             _shade_outages(ax, r.outages)
             sg = 2.0 * d["sigma_ned_m"][:, k]
-            ax.fill_between(d["t_s"], -sg, sg, color="tab:red", alpha=0.15, lw=0,
+            ax.fill_between(d["t_s"], -sg, sg, color="tab:red", alpha=0.12, lw=0,
                             label="KNS 2 sigma")
-            ax.plot(d["t_s"], d["d_ned_m"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
-            _difference_axis(ax, d["d_ned_m"][m, k], 1.0, f"{name}, m")
+            ax.plot(*_broken(d["t_s"], d["d_ned_m"][:, k]), lw=0.8, color="tab:red",
+                    label="KNS - GPS")
+            # the axis spans the errors (a sigma far above them would flatten them), the
+            # band up to three times that
+            lim = _robust_limit(d["d_ned_m"][m, k], 0.2)
+            band = np.nanmedian(sg[m]) if m.any() else np.nan
+            if np.isfinite(band):
+                lim = max(lim, min(1.15 * band, 3.0 * lim))
+            _difference_axis(ax, [lim / 1.3], 0.2, f"{name}, m")
         axes[0].legend(loc="upper right", fontsize=8)
         axes[0].set_title(f"{title}: position minus GPS (grey: GNSS withheld)")
         axes[-1].set_xlabel("time from log start, s")
@@ -803,9 +920,10 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         a = c.get("autopilot", {})
         for k, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
             _shade_outages(ax, r.outages)
-            ax.plot(d["t_s"], d["d_v_ned_mps"][:, k], lw=0.8, color="tab:red", label="KNS - GPS")
+            ax.plot(*_broken(d["t_s"], d["d_v_ned_mps"][:, k]), lw=0.8, color="tab:red",
+                    label="KNS - GPS")
             if "d_v_ned_mps" in a:
-                ax.plot(a["t_s"], a["d_v_ned_mps"][:, k], lw=0.8, color="tab:blue",
+                ax.plot(*_broken(a["t_s"], a["d_v_ned_mps"][:, k]), lw=0.8, color="tab:blue",
                         label="KNS - autopilot", alpha=0.8)
             _difference_axis(ax, d["d_v_ned_mps"][m, k], 0.3, f"v {name}, m/s")
         axes[0].legend(loc="upper right", fontsize=8)
@@ -819,7 +937,7 @@ def write_plots(r: ReplayResult, out: Path) -> list[Path]:
         d = np.degrees(a["d_euler_rad"])
         for k, (ax, name) in enumerate(zip(axes, ("roll", "pitch", "yaw"))):
             _shade_outages(ax, r.outages)
-            ax.plot(a["t_s"], d[:, k], lw=0.8, color="tab:purple")
+            ax.plot(*_broken(a["t_s"], d[:, k], wrap=180.0), lw=0.8, color="tab:purple")
             ax.axhline(0.0, color="k", lw=0.5)
             _difference_axis(ax, d[m, k], 2.0, f"{name}, deg")
         src = log.reference["autopilot_attitude"].source

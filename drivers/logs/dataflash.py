@@ -9,14 +9,18 @@ Records used (field units as ArduPilot logs them):
 - ``GPS``/``GPS2`` (or ``I``): ``Lat``/``Lng`` deg, ``Alt`` m MSL, ``Spd`` m/s, ``GCrs`` deg,
   ``VZ`` m/s (down positive), ``Status`` (= MAVLink GPS_FIX_TYPE), ``NSats``, ``HDop`` ->
   :class:`GnssFix`, source ``df/GPS:<instance>``. Accuracy from the matching ``GPA`` record
-  (``HAcc``, ``VAcc``, ``SAcc``) when logged, else ``HDop * uere_m / sqrt(2)`` per axis.
+  (``HAcc``, ``VAcc``, ``SAcc``) when logged (the receiver's own accuracy estimate); without
+  GPA none, unless asked for one from ``HDop * uere_m / sqrt(2)`` per axis (a guess from
+  the geometry, not the receiver's estimate: the fusion core would take it as one).
 - ``RFND``: ``Dist`` (or ``Dist1``) m, ``Orient`` (25 = down), ``Stat`` (4 = good) ->
   :class:`RadarAltitude`.
 - The autopilot's solution: ``ATT`` (Roll, Pitch, Yaw deg) -> ``autopilot_attitude``;
   ``XKF1``/``NKF1``/``EKF1`` (VN, VE, VD m/s; core ``C`` = 0 when logged) ->
-  ``autopilot_velocity``; ``POS`` (Lat, Lng deg, Alt m MSL) -> ``autopilot_position``.
-  Without any EKF record ATT is the DCM's, which reports the vehicle body frame turned
-  from the IMU frame by AHRS_TRIM_X/Y/Z; the series says so in its ``attrs``.
+  ``autopilot_velocity``; ``POS`` (Lat, Lng deg, Alt m MSL) -> ``autopilot_position``,
+  or without POS the EKF's PN, PE, PD (m) about an origin fitted to the GPS.
+  Without any EKF record, or with ``AHRS_EKF_USE = 0`` (the EKF ran beside the DCM,
+  which the autopilot flew on), ATT is the DCM's, which reports the vehicle body frame
+  turned from the IMU frame by AHRS_TRIM_X/Y/Z; the series says so in its ``attrs``.
 
 Record time: ``TimeUS`` (us) or ``TimeMS`` (ms) of the boot clock; old GPS records (whose
 ``TimeMS`` is GPS time of week) carry the boot time in ``T`` (ms).
@@ -30,6 +34,7 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 from pymavlink import DFReader
 
 from drivers.counters import Counters, Reason
@@ -74,7 +79,7 @@ def _instance(m, base: str) -> int:
 class _DataflashDecoder:
     """Maps DataFlash records to samples and reference rows (one pass, then ``finish``)."""
 
-    def __init__(self, geoid_undulation_m: float, uere_m: float, limits: Limits,
+    def __init__(self, geoid_undulation_m: float, uere_m: float | None, limits: Limits,
                  counters: Counters):
         self.geoid_undulation_m = geoid_undulation_m
         self.uere_m = uere_m
@@ -85,6 +90,7 @@ class _DataflashDecoder:
         self.gpa: dict[tuple[int, float], tuple] = {}
         self.att_rows: list[tuple] = []
         self.ekf_rows: dict[str, list[tuple]] = {k: [] for k in _EKF_TYPES}
+        self.ekf_pos_rows: dict[str, list[tuple]] = {k: [] for k in _EKF_TYPES}   # PN PE PD
         self.pos_rows: list[tuple] = []
         self.params: dict[str, float] = {}
         self.messages: list[str] = []
@@ -117,6 +123,9 @@ class _DataflashDecoder:
         elif kind in _EKF_TYPES:
             if _field(m, "C", 0) == 0:
                 self.ekf_rows[kind].append((t, m.VN, m.VE, m.VD))
+                pn, pe, pd = _field(m, "PN"), _field(m, "PE"), _field(m, "PD")
+                if None not in (pn, pe, pd):
+                    self.ekf_pos_rows[kind].append((t, float(pn), float(pe), float(pd)))
         elif kind == "POS":
             self.pos_rows.append((t, math.radians(m.Lat), math.radians(m.Lng),
                                   m.Alt + self.geoid_undulation_m))
@@ -140,8 +149,8 @@ class _DataflashDecoder:
         h_msl = float(m.Alt)
         hacc, vacc, sacc = self.gpa.get((instance, t), (None, None, None))
         hdop = _field(m, "HDop")
-        sigma_h = (float(hacc) if hacc else
-                   float(hdop) * self.uere_m / math.sqrt(2.0) if hdop and hdop < _HDOP_UNKNOWN else None)
+        sigma_h = (float(hacc) if hacc else float(hdop) * self.uere_m / math.sqrt(2.0)
+                   if self.uere_m is not None and hdop and hdop < _HDOP_UNKNOWN else None)
         fix = GnssFix(
             t_device_s=t, t_rx_s=t, source=f"{SOURCE}/GPS:{instance}", valid=status >= _GPS_3D_FIX,
             lat_rad=math.radians(float(m.Lat)), lon_rad=math.radians(float(m.Lng)),
@@ -178,13 +187,18 @@ class _DataflashDecoder:
             reference["gps"] = g
         ekf = next((k for k in _EKF_TYPES if self.ekf_rows[k]), None)
         att_attrs = {"frame": "imu"}
-        if ekf is None:
+        # ATT is the DCM's (of the vehicle frame) without an EKF, and with one that the
+        # autopilot does not fly on (AHRS_EKF_USE = 0, ArduPilot 3.1-3.3)
+        if ekf is None or self.params.get("AHRS_EKF_USE", 1.0) == 0.0:
             att_attrs = {"frame": "vehicle", "trim_rad": tuple(
                 self.params.get(f"AHRS_TRIM_{a}", 0.0) for a in "XYZ")}
+        position = reference_from_rows("autopilot_position", "POS", self.pos_rows)
+        if position is None and ekf is not None and "gps" in reference:
+            position = _ekf_position(ekf, self.ekf_pos_rows[ekf], reference["gps"])
         series = [
             reference_from_rows("autopilot_attitude", "ATT", self.att_rows, att_attrs),
             reference_from_rows("autopilot_velocity", ekf or "", self.ekf_rows.get(ekf, [])),
-            reference_from_rows("autopilot_position", "POS", self.pos_rows),
+            position,
         ]
         reference.update({s.name: s for s in series if s is not None})
         firmware = next((msg for msg in self.messages
@@ -192,11 +206,40 @@ class _DataflashDecoder:
                                             "ArduSub"))), None)
         meta = {"format": "dataflash", "firmware": firmware, "params": self.params,
                 "vehicle": _vehicle(firmware),
-                "autopilot_estimator": ekf or "DCM",
+                "autopilot_estimator": ("DCM" if att_attrs["frame"] == "vehicle" else ekf),
                 "gnss_antenna_b_m": tuple(self.params.get(f"GPS_POS1_{a}",
                                                           self.params.get(f"GPS_POS_{a}", 0.0))
                                           for a in "XYZ")}
         return LogData(path, "dataflash", "device", samples, reference, self.counters, meta)
+
+
+_EARTH_RADIUS_M = 6378137.0
+
+
+def _ekf_position(ekf: str, rows: list[tuple], gps) -> object | None:
+    """The autopilot's position from its EKF's PN, PE, PD (m from the EKF's origin) where
+    the log has no POS: the origin (not logged without ORGN) is placed where the EKF's
+    track sits on the GPS's, the median of GPS minus EKF over the GPS epochs (a local
+    tangent plane at the first fix; the series' ``attrs`` say so). Columns as POS."""
+    if len(rows) < 2 or len(gps) < 2:
+        return None
+    a = np.asarray(rows, float)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    lat0, lon0, h0 = float(gps["lat_rad"][0]), float(gps["lon_rad"][0]), float(gps["h_m"][0])
+    k_e = _EARTH_RADIUS_M * math.cos(lat0)
+    g_ned = np.column_stack([(gps["lat_rad"] - lat0) * _EARTH_RADIUS_M,
+                             (gps["lon_rad"] - lon0) * k_e, h0 - gps["h_m"]])
+    inside = (gps.t_s >= a[0, 0]) & (gps.t_s <= a[-1, 0])
+    if not inside.any():
+        return None
+    e_ned = np.column_stack([np.interp(gps.t_s[inside], a[:, 0], a[:, k]) for k in (1, 2, 3)])
+    origin = np.median(g_ned[inside] - e_ned, axis=0)
+    ned = a[:, 1:] + origin
+    out = [(t, lat0 + n / _EARTH_RADIUS_M, lon0 + e / k_e, h0 - d)
+           for t, (n, e, d) in zip(a[:, 0], ned)]
+    return reference_from_rows("autopilot_position", f"{ekf} PN/PE/PD", out,
+                               {"origin": "fitted to GPS (median offset): the EKF's own "
+                                          "origin is not logged"})
 
 
 def _vehicle(firmware: str | None) -> str | None:
@@ -225,13 +268,13 @@ def _quiet_stderr():
         os.close(devnull)
 
 
-def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float = 3.0,
+def read_dataflash(path, *, geoid_undulation_m: float = 0.0, uere_m: float | None = None,
                    limits: Limits = Limits(), counters: Counters | None = None) -> LogData:
     """Decode an ArduPilot DataFlash ``.bin`` log.
 
     ``geoid_undulation_m``: added to the logged MSL heights (GPS, POS) to give ellipsoidal
     heights; ``uere_m``: 1-sigma user-equivalent range error (m) for a horizontal sigma from
-    HDOP when the log has no GPA accuracy; ``limits``: plausibility limits of the samples.
+    HDOP when the log has no GPA accuracy (default None: no sigma); ``limits``: plausibility limits of the samples.
     Bytes skipped between records (corruption) count as ``garbage_bytes`` of source
     ``df``; a record cut short at the end as ``truncated``."""
     p = Path(path)

@@ -24,8 +24,8 @@ from ..aiding.spoofing import SpoofConfig
 from ..configschema import param
 from . import earth
 from .consistency import NisMonitor
-from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize_rows, quat_to_dcm,
-                       rotvec_to_quat_rows)
+from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize,
+                       quat_normalize_rows, quat_to_dcm, rotvec_to_quat_rows)
 from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
 from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
@@ -78,8 +78,12 @@ class FilterConfig:
                                     doc="GNSS back after a gap this long: reset to it")
     gnss_use_position: bool = param(True)
     gnss_use_vertical_velocity: bool = param(True)
-    gnss_pos_white_sigma_m: float = param(0.2, min=0.01, unit="m")
-    gnss_vel_sigma_mps: float = param(0.015, min=0.001, unit="m/s", doc="if not reported")
+    gnss_pos_white_sigma_m: float = param(
+        0.2, min=0.01, unit="m", doc="white position noise; the floor under the receiver's "
+                                     "reported accuracy (docs/config.md, GNSS accuracy)")
+    gnss_vel_sigma_mps: float = param(
+        0.015, min=0.001, unit="m/s", doc="white velocity noise; the floor under the "
+                                          "receiver's reported speed accuracy")
     rvs_states: bool = param(True, doc="estimate the RVS misalignment, latency (and "
                                        "Doppler scale in full)")
     rvs_learn_with_gnss: bool = param(True, doc="fuse the Doppler while GNSS is valid too")
@@ -441,6 +445,27 @@ class NavFilter:
         sl = self.layout[block]
         idx = np.arange(sl.start, sl.stop)
         self.P[:, idx, idx] += np.broadcast_to(np.asarray(sigma, float) ** 2, idx.shape)
+
+    def turn_heading(self, d_psi_rad) -> None:
+        """Turn the solution by ``d_psi_rad`` (B,) about the navigation frame's down axis
+        (a heading aligned from outside the filter): the attitude, the velocity and the
+        history of velocity, specific force and attitude (the INS integrated them with the
+        heading that was wrong by as much)."""
+        d = np.asarray(d_psi_rad, float)
+        dq = np.zeros((self.B, 4))
+        dq[:, 0], dq[:, 3] = np.cos(0.5 * d), np.sin(0.5 * d)
+        c, sn = np.cos(d), np.sin(d)
+
+        def turn(v):                                   # (..., B, 3) about down
+            out = v.copy()
+            out[..., 0] = c * v[..., 0] - sn * v[..., 1]
+            out[..., 1] = sn * v[..., 0] + c * v[..., 1]
+            return out
+        s = self.ins.state
+        s.q_nb = quat_normalize(quat_mul(dq, s.q_nb))
+        s.v_n_mps = turn(s.v_n_mps)
+        self._hist_v, self._hist_f = turn(self._hist_v), turn(self._hist_f)
+        self._hist_q = quat_normalize(quat_mul(dq[None], self._hist_q))
 
     def couple_tilt_to_accel_bias(self) -> None:
         """After levelling at rest: the tilt error is the accelerometer bias's image,
