@@ -63,7 +63,7 @@ class GnssControl:
         self.forced = np.zeros(batch, bool)             # reset to the next valid fix
         self.refused_epochs = np.zeros(batch, int)
         self.divergence_resets = np.zeros(batch, int)
-        self.first_rejected_s = np.full(batch, np.nan)  # of the current run of rejections
+        self.first_rejected_s = np.full(batch, np.nan)  # of the current run of refused positions
         self.consecutive_pos_rejections = np.zeros(batch, int)
         # the independent aid siding with the INS at the first rejection of the run: a pull
         # of the filter by the refused fixes may make the aid look inconsistent afterwards
@@ -123,11 +123,11 @@ class GnssControl:
         fuse = valid & self.acquired & ~again & ~late_heading & ~creeping & ~refused
         if fuse.any():
             self._fuse(filt, ep, fuse)
-            for b in np.flatnonzero(fuse & (self.consecutive_rejections == 1)):
+            for b in np.flatnonzero(fuse & (self.consecutive_pos_rejections == 1)):
                 self._aid_at_first[b] = aid[b] if independent[b] else None
-            # a run of refused positions (a velocity alone is refused in hard manoeuvres)
-            run = ((self.consecutive_pos_rejections >= mon.cfg.suspect_after)
-                   | (self.consecutive_rejections >= self.reacquire_after))
+            # a run of refused positions: a velocity alone is refused in hard manoeuvres (the
+            # latency model's doubt), for ten epochs and more in a take-off run
+            run = self.consecutive_pos_rejections >= mon.cfg.suspect_after
             mon.refused_fixes(ep.t_s, self.first_rejected_s, fuse & run, self._aid_at_first)
         self.resets += again | late_heading
         reset = acquire | again | late_heading
@@ -136,26 +136,25 @@ class GnssControl:
         self.last_valid_s = np.where(valid, ep.t_s, self.last_valid_s)
 
     def _measurements(self, filt, ep):
-        """The fix's (name, innovation, H, R) updates: position (when used), velocity."""
+        """The fix's (name, innovation, H, R) updates, position (when used) then velocity,
+        each built when it is reached (after the update before it)."""
         cfg, L = self.cfg, filt.layout
-        out = []
         if cfg.gnss_use_position and "dr" in L:
-            out.append(("gnss_pos",) + position_measurement(filt, L, ep,
-                                                            cfg.gnss_pos_white_sigma_m))
-        out.append(("gnss_vel",) + velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
-                                                        cfg.gnss_use_vertical_velocity))
-        return out
+            yield ("gnss_pos",) + position_measurement(filt, L, ep, cfg.gnss_pos_white_sigma_m)
+        yield ("gnss_vel",) + velocity_measurement(filt, L, ep, cfg.gnss_vel_sigma_mps,
+                                                   cfg.gnss_use_vertical_velocity)
 
     def _fuse(self, filt, ep, mask) -> None:
         rejected = np.zeros_like(mask)
         for name, z, H, R in self._measurements(filt, ep):
             rejected |= filt.apply_update(name, z, H, R, mask=mask).rejected_gate
             if name == "gnss_pos":
+                self.first_rejected_s = np.where(           # a run of refused positions
+                    mask & rejected & (self.consecutive_pos_rejections == 0), ep.t_s,
+                    self.first_rejected_s)
                 self.consecutive_pos_rejections = np.where(
                     mask, np.where(rejected, self.consecutive_pos_rejections + 1, 0),
                     self.consecutive_pos_rejections)
-        self.first_rejected_s = np.where(mask & rejected & (self.consecutive_rejections == 0),
-                                         ep.t_s, self.first_rejected_s)
         self.consecutive_rejections = np.where(mask, np.where(rejected,
                                                self.consecutive_rejections + 1, 0),
                                                self.consecutive_rejections)

@@ -4,8 +4,8 @@ the B realizations of a NavFilter (docs/spoofing.md). Pure computation.
 Two tests, each naming its evidence and its estimated onset:
 
 - **Refused fixes** (a jump, a fast drag-off, meaconing): ``suspect_after`` GNSS positions
-  in a row outside the innovation gate (or as many epochs as make GnssControl consider a
-  reset; a velocity alone is refused in hard manoeuvres) while an independent aid (the Doppler velocity, the
+  in a row outside the innovation gate (a velocity alone is refused in hard manoeuvres)
+  while an independent aid (the Doppler velocity, the
   rotor-drag velocity) is fused, inside its gate and consistent: the INS is confirmed,
   the fixes are not. Onset: the first refused epoch.
 - **A pull below the gate** (a slow drag-off the filter follows): while GNSS is fused, the

@@ -34,7 +34,12 @@ def test_daemon_refuses_a_drag_off_and_says_so(tmp_path):
     modes = r.report["modes"]
     left = [e for e in modes if e["t_motion_s"] is not None
             and ONSET_S <= e["t_motion_s"] < ONSET_S + SPOOF_S and e["mode"] != "gnss"]
-    assert left and "gnss spoofing suspected" in left[0]["text"], modes
+    assert left and left[0]["mode"] == "rvs", modes
+    # the mode change says why: at once, or (GNSS already gated out) in a change to the
+    # same mode when the spoofing is found
+    why = [e["text"] for e in r.emulator.scorer.statustext
+           if e["text"].startswith("KNS ") and "->rvs: gnss spoofing suspected" in e["text"]]
+    assert why, [e["text"] for e in r.emulator.scorer.statustext]
 
     rows = r.emulator.scorer.series("global_position_int")
     t_m = rows[:, 0] - HOLD_S
