@@ -41,7 +41,11 @@ FIRST_S, SPACING_S = 25.0, 22.0          # first fault window (s of motion), spa
 SETTLE_S = 10.0                          # the fault's window is judged until this after it
 RECOVERED_M = 10.0                       # horizontal error bound once recovered, m
 PACE_LAG_S = None                        # no pacing: a link fault stops the outputs, and a held flight would hold the fault window with it
-OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0}},
+OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0},
+                        # fixes the Doppler refutes (the 100 m step; stamps 0.5 s back,
+                        # 22 m off) are spoofing to KNS: re-admitted after 2 s of
+                        # agreement, to be back in gnss inside the faults' spacing
+                        "filter": {"spoofing": {"readmit_s": 2.0}}},
              # at x5 a wall second is 5 s of flight: report sources silent for 1 s
              "health": {"log_period_s": 1.0, "source_timeout_s": 0.2},
              "output": {"global_position_rate_hz": 50.0}}      # 4 scored positions per s of flight
@@ -87,8 +91,8 @@ FLIGHTS = {
         Case("rvs_stuck", 8.0, count="codecs:stuck", at_least="one", log=r"OPTICAL_FLOW:0: rejected \d+ \(stuck\)"),
     ),
     "events": (
-        Case("gnss_step", 8.0, value=100.0, count="gate:gnss_pos_rejected", at_least="one",
-             log=r"mode gnss -> rvs", degraded="mode"),
+        Case("gnss_step", 8.0, value=100.0, count="core:spoofing_detections", at_least="one",
+             log=r"gnss spoofing suspected", degraded="mode"),
         Case("imu_gap", 0.5, count="core:imu_gap_bridged", at_least="one", log=r"", degraded="sigma"),
         Case("timestamp_back", 5.0, value=0.5, count="aligner:imu_not_increasing", at_least="one", log=r""),
         Case("timestamp_jump", 5.0, value=30.0, count="aligner:timeline_restarts", at_least="one",
