@@ -301,28 +301,37 @@ def test_fusion_core_reports_fresh_test_ratios_only():
     assert 398 * dt - 10.0 > TEST_RATIO_MAX_AGE_S and all(math.isnan(r) for r in ratios[398])
 
 
-def test_rates_are_not_judged_while_the_autopilot_boots():
-    # GIVEN an autopilot heard right at its boot (SYSTEM_TIME 1 s), streaming HIGHRES_IMU at
-    # 40 of the 100 Hz asked (ArduCopter SITL: 64 of 200 Hz in its first 2 s, issue 17)
+def _stream_imu_from_boot(system_time: bool):
+    """An autopilot heard at its boot (with SYSTEM_TIME from 1 s, or none) streaming
+    HIGHRES_IMU at 40 of the 100 Hz asked for 14 s; (notices at 10.5 s, all notices)."""
     link, notices = make_link(streams=("imu",), boot_grace_s=10.0)
     fc = Fc()
     link.on_message(fc.heartbeat(), 0.0)
-    link.on_message(fc.system_time(1.0), 0.0)
+    if system_time:
+        link.on_message(fc.system_time(1.0), 0.0)
     no_origin_yet(link, fc, 0.0)
     for cmd in decode(link.poll(0.0)):
         link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), 0.01)
-    t = 0.0
+    t, early = 0.0, None
     while t < 14.0:
         t = round(t + 0.025, 3)
         link.on_message(fc.imu(), t)
         if round(t * 1000) % 100 == 0:
             for cmd in tick(link, fc, t):
                 link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), t)
-        if round(t * 1000) % 1000 == 0:
+        if system_time and round(t * 1000) % 1000 == 0:
             link.on_message(fc.system_time(1.0 + t), t)
         if t == 10.5:
-            # THEN nothing is said while a window begins in its first 10 s of uptime
-            assert not [n for n in notices if "HIGHRES_IMU" in n[1]], notices
+            early = list(notices)
+    return early, notices
+
+
+def test_rates_are_not_judged_while_the_autopilot_boots():
+    # GIVEN an autopilot heard right at its boot (SYSTEM_TIME 1 s), streaming HIGHRES_IMU at
+    # 40 of the 100 Hz asked (ArduCopter SITL: 64 of 200 Hz in its first 2 s, issue 17)
+    early, notices = _stream_imu_from_boot(system_time=True)
+    # THEN nothing is said while a window begins in its first 10 s of uptime
+    assert not [n for n in early if "HIGHRES_IMU" in n[1]], early
     # AND once the windows lie after them, the low rate is reported as usual
     assert [n for n in notices if "HIGHRES_IMU" in n[1]] == [
         ("error", "KNS: HIGHRES_IMU 40/100 Hz: too slow to navigate")]
@@ -330,23 +339,10 @@ def test_rates_are_not_judged_while_the_autopilot_boots():
 
 def test_rates_are_not_judged_before_the_autopilot_says_its_uptime():
     # GIVEN an autopilot heard at its boot whose SYSTEM_TIME has not come yet, streaming
-    # HIGHRES_IMU at 62 of 200 Hz (ArduCopter SITL 2 s after its first HEARTBEAT, issue 17)
-    link, notices = make_link(streams=("imu",), boot_grace_s=10.0)
-    fc = Fc()
-    link.on_message(fc.heartbeat(), 0.0)
-    no_origin_yet(link, fc, 0.0)
-    for cmd in decode(link.poll(0.0)):
-        link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), 0.01)
-    t = 0.0
-    while t < 14.0:
-        t = round(t + 0.025, 3)
-        link.on_message(fc.imu(), t)
-        if round(t * 1000) % 100 == 0:
-            for cmd in tick(link, fc, t):
-                link.on_message(fc.ack(cmd.command, G.MAV_RESULT_ACCEPTED), t)
-        if t == 10.5:
-            # THEN nothing is said within boot_grace_s of its first HEARTBEAT
-            assert not [n for n in notices if "HIGHRES_IMU" in n[1]], notices
+    # HIGHRES_IMU (ArduCopter SITL 2 s after its first HEARTBEAT, issue 17)
+    early, notices = _stream_imu_from_boot(system_time=False)
+    # THEN nothing is said within boot_grace_s of its first HEARTBEAT
+    assert not [n for n in early if "HIGHRES_IMU" in n[1]], early
     # AND after it the low rate is reported (it may never send SYSTEM_TIME)
     assert [n for n in notices if "HIGHRES_IMU" in n[1]] == [
         ("error", "KNS: HIGHRES_IMU 40/100 Hz: too slow to navigate")]
