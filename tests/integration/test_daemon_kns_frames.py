@@ -82,6 +82,9 @@ protocol = "ubx"
 [timing]
 timesync_period_s = 0.2
 
+[fusion.filter.doppler]
+latency_s = 0.4                    # the simulated RVS's (SPEC 1.3), not the 0.3 s default
+
 [output]
 time_base = "fusion"
 odometry_frame = "LOCAL_NED"
@@ -157,7 +160,7 @@ def test_three_clock_domains_over_loopback(tmp_path):
     assert stats["timesync"]["fc"]["replies"] > 3
     modes = [(old, new) for _, old, new, _ in stats["modes"]]
     assert modes[:2] == [("align", "inertial"), ("inertial", "gnss")], modes
-    assert all(old != "gnss" for old, _ in modes[2:]), f"GNSS lost: {modes}"
+    assert all(old != "gnss" for old, _ in modes[2:]), f"GNSS lost: {stats['modes']}"
 
     odo = [m for _, m in decode(got) if m.get_type() == "ODOMETRY"]
     assert odo and all(m.frame_id == mavlink.MAV_FRAME_LOCAL_NED for m in odo)
