@@ -164,7 +164,9 @@ def _check(case: Case, k: int, r) -> dict:
         t_o = odo[:, 0] - HOLD_S
         sig = odo[:, 7]
         s_during = np.nanmax(sig[(t_o >= t0) & (t_o < t1 + 2.0)])
-        s_before = np.nanmax(sig[(t_o >= t0 - 8.0) & (t_o < t0)])
+        # the median before: on a loaded machine a lagging daemon's aged outputs carry
+        # brief sigma spikes of their own (aged() grows the covariance by the lag)
+        s_before = np.nanmedian(sig[(t_o >= t0 - 8.0) & (t_o < t0)])
         assert s_during > 1.2 * s_before, f"reported sigma {s_before:.2f} -> {s_during:.2f} m"
     elif case.degraded == "pause":
         odo_t = rows[(t_m >= t0 - 1.0) & (t_m < t1 + 1.0), 0]

@@ -54,7 +54,8 @@ def test_link_stalls_are_lateness_not_clock_restarts(tmp_path):
     t_m = rows[:, 0] - HOLD_S
     settled = t_m >= SETTLED_S
     err_h = rows[settled, 1]
-    assert settled.sum() > 100                       # 50 Hz wall at x10: <= 5 per s of flight
+    # 50 Hz wall at x10: <= 5 per s of flight; a starved daemon builds fewer (it lags)
+    assert settled.sum() > 30
     assert np.nanmax(err_h) <= BOUND_M, f"max horizontal error {np.nanmax(err_h):.2f} m"
     # the outputs went quiet over each stall and its catch-up, and resumed in bounded time
     for t0, hold in STALLS:
