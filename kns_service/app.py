@@ -390,6 +390,10 @@ class _Stop(Exception):
     """Raised inside the task group to end it."""
 
 
+class _WarmUpInterrupted(BaseException):
+    """SIGINT/SIGTERM arrived during the warm-up (raised by its signal handler)."""
+
+
 class StartupError(RuntimeError):
     """An input could not be opened (the message names it and why)."""
 
@@ -549,7 +553,7 @@ class App:
                      self.cfg.output.estimator_status_rate_hz)
             if self.autopilot is not None:
                 log.info("%s", describe(self.cfg))
-            self._warm_up()
+            self._interruptible(self._warm_up)
             # everything loaded so far (modules, dialects, the core) is never garbage: keep
             # it out of the collector's full passes, which would otherwise stall the loop
             gc.collect()
@@ -571,11 +575,33 @@ class App:
         finally:
             await self._shutdown()
 
+    def _interruptible(self, work: Callable[[], None]) -> None:
+        """Run ``work`` (synchronous: the event loop, and with it its signal handlers, wait)
+        so that SIGINT or SIGTERM stops it at once and asks the daemon to stop."""
+        import signal
+        import threading
+        if threading.current_thread() is not threading.main_thread():
+            work()
+            return
+
+        def on_signal(signum, _frame):
+            self.request_stop(f"received {signal.Signals(signum).name}")
+            raise _WarmUpInterrupted
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            work()
+        except _WarmUpInterrupted:
+            log.info("warm-up interrupted: %s", self._stop_reason)
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+
     def _warm_up(self) -> None:
         """Run a throwaway fusion core through a synthetic stationary alignment and a few
         GNSS fixes, carry its solution over one IMU sample with an output predictor and
         build each output once, so that the first real alignment and output instant do
-        not stall the fusion loop for the one-off compilation and lazy loading (~0.2 s)."""
+        not stall the fusion loop for the one-off compilation and lazy loading (0.5 s on an
+        idle 2-core machine with numba's cache warm; seconds when loaded or cold)."""
         from dataclasses import replace as _replace
 
         from drivers.samples import GnssFix, ImuSample
