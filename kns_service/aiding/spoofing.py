@@ -49,7 +49,9 @@ class SpoofConfig:
     """The spoofing monitor's tests and the re-admission of GNSS."""
 
     enabled: bool = param(True, doc="test GNSS against the independent aids")
-    suspect_after: int = param(3, min=1, max=100,
+    # 2: the nominal paper-rvs Monte Carlo (230 runs) raised no alarm with 2 either, and the
+    # 2 m/s drag-off is caught within 5 s (3 took 6 s at worst)
+    suspect_after: int = param(2, min=1, max=100,
                                doc="GNSS positions in a row refused by the gate while an "
                                    "independent aid confirms the INS -> spoofing suspected")
     window_s: float = param(20.0, min=1.0, max=600.0, unit="s",
