@@ -8,9 +8,16 @@ of the INS frame, C' = (I + [delta x]) C, changes the yaw by
     d yaw / d delta = ( -C_00 C_20 / s, -C_10 C_20 / s, 1 ),   s = C_00^2 + C_10^2
 
 (the horizontal terms vanish when level). The filter's attitude error psi is defined by
-C_true = exp([psi x]) C_est, so C_est = (I - [psi x]) C_true and
+C_true = exp([psi x]) C_est, so C_est = (I - [psi x]) C_true. The autopilot's yaw is the
+true heading plus a bias b (its compass's residual deviation and declination, its own
+filter's lag: correlated over minutes, a random-walk state ``heading_bias``, rad) plus
+white noise, so with b^ the estimate and x_b = b - b^
 
-    z = yaw^ - yaw_meas (wrapped to +-pi) = -(d yaw / d delta) psi + noise.
+    z = yaw^ - (yaw_meas - b^) (wrapped to +-pi) = -(d yaw / d delta) psi - x_b + noise.
+
+While GNSS observes the heading (accelerations, turns) the bias is learnt; in a GNSS
+outage the measurement holds the INS heading's drift (the gyro's) without pulling the
+heading onto the autopilot's biased yaw.
 """
 from __future__ import annotations
 
@@ -29,9 +36,15 @@ class HeadingConfig:
     enabled: bool = param(False, doc="fuse the autopilot's yaw (ATTITUDE) as a heading "
                                      "measurement (the FC link must take 'attitude')")
     sigma_deg: float = param(3.0, min=0.01, max=90.0, unit="deg",
-                             doc="1 sigma of the autopilot's yaw about the true heading "
-                                 "(compass, its own filter's lag); its errors are correlated "
-                                 "over minutes, so not below a few degrees")
+                             doc="1 sigma of the autopilot's yaw about the true heading plus "
+                                 "its bias, taken as white at min_interval_s (its filter's "
+                                 "lag in turns, the ATTITUDE's stamping)")
+    bias_sigma_deg: float = param(3.0, min=0.0, max=180.0, unit="deg",
+                                  doc="initial 1 sigma of the bias of the autopilot's yaw "
+                                      "(compass deviation, declination, its filter's lag); "
+                                      "adds the heading_bias state")
+    bias_psd_rad2ps: float = param(1e-6, min=0.0, max=1.0, unit="rad^2/s",
+                                   doc="random walk of that bias (about 1 deg in 5 min)")
     min_interval_s: float = param(1.0, min=0.0, max=60.0, unit="s",
                                   doc="fuse at most one yaw per interval (its errors are not "
                                       "white: more often only fakes confidence)")
@@ -56,9 +69,11 @@ def heading_measurement(nav, layout, t_s: float, yaw_meas_rad, cfg: HeadingConfi
     against the INS attitude interpolated from its history at that time."""
     _, _, _, q = nav.history_at(np.full(nav.B, t_s), with_attitude=True)
     C = quat_to_dcm(q)
-    z = np.angle(np.exp(1j * (yaw_of(C) - np.asarray(yaw_meas_rad, float))))[:, None]
+    b = nav.est.extra["heading_bias"][:, 0]
+    z = np.angle(np.exp(1j * (yaw_of(C) - (np.asarray(yaw_meas_rad, float) - b))))[:, None]
     H = np.zeros((nav.B, 1, layout.n))
     H[:, 0, layout["psi"]] = -yaw_jacobian(C)
+    H[:, 0, layout["heading_bias"]] = -1.0
     R = np.full((nav.B, 1, 1), np.radians(cfg.sigma_deg) ** 2)
     return z, H, R
 

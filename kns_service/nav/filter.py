@@ -106,7 +106,8 @@ class FilterConfig:
         rvs = FULL_RVS_BLOCKS if self.rvs_states else ()
         drag = DRAG_BLOCKS if self.drag.enabled else ()
         baro = ("baro_bias",) if self.baro.enabled else ()
-        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag + baro
+        heading = ("heading_bias",) if self.heading.enabled else ()
+        return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag + baro + heading
 
     @classmethod
     def paper(cls) -> "FilterConfig":
@@ -162,6 +163,8 @@ class NavFilter:
             self.q_psd[self.layout["wind"]] = cfg.drag.wind_psd_m2ps3
         if "baro_bias" in self.layout:
             self.q_psd[self.layout["baro_bias"]] = cfg.baro.bias_psd_m2ps
+        if "heading_bias" in self.layout:
+            self.q_psd[self.layout["heading_bias"]] = cfg.heading.bias_psd_rad2ps
         self.est = SensorEstimates(np.zeros((B, 3)), np.zeros((B, 3)), np.zeros((B, 3)),
                                    np.zeros((B, 3)), np.full(B, cfg.gnss_vel_latency_s),
                                    {"mg": np.zeros((B, 6)), "gamma": np.zeros((B, 3)),
@@ -169,7 +172,8 @@ class NavFilter:
                                     "k_rvs": np.zeros((B, 1)), "wind": np.zeros((B, 2)),
                                     "drag_mu": np.tile(cfg.drag.mu_per_s, (B, 1)),
                                     "drag_c": np.zeros((B, 2)),
-                                    "baro_bias": np.zeros((B, 1))})
+                                    "baro_bias": np.zeros((B, 1)),
+                                    "heading_bias": np.zeros((B, 1))})
         # what the GNSS latency is reset to at an in-motion heading alignment (value s,
         # sigma s): the configured nominal, or a stored calibration (nav.calibration)
         self.tau_gnss_prior = (cfg.gnss_vel_latency_s, cfg.initial.tau_gnss_s)
@@ -224,6 +228,7 @@ class NavFilter:
         put("drag_mu", [self.cfg.drag.mu_sigma_per_s] * 2)
         put("drag_c", [self.cfg.drag.offset_sigma_mps2] * 2)
         put("baro_bias", self.cfg.baro.bias_sigma_m)
+        put("heading_bias", np.radians(self.cfg.heading.bias_sigma_deg))
         put("gnss_pb", [m.gnss_pos_sys_h_sigma_m, m.gnss_pos_sys_h_sigma_m,
                         m.gnss_pos_sys_v_sigma_m])
         if "gnss_pc" in L:
@@ -431,7 +436,7 @@ class NavFilter:
             e.accel_scale = e.accel_scale + x[:, L["sa"]]
         if "tau_gnss" in L:
             e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
-        for name in ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS + ("baro_bias",):
+        for name in ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS + ("baro_bias", "heading_bias"):
             if name in L:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
         if "mg" in L:

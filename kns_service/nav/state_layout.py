@@ -24,13 +24,15 @@ Block names used by the error model and the measurement models:
     drag_c    residual constant specific force of the drag model,
               body x, y (m/s^2)                                    2
     baro_bias residual barometric height bias (m)                  1
+    heading_bias residual bias of the autopilot's yaw (rad)        1
 """
 from __future__ import annotations
 
 BLOCK_SIZES = {"dr": 3, "dv": 3, "dv_h": 2, "psi": 3, "bg": 3, "ba": 3, "sg": 3, "sa": 3, "mg": 6,
                "tau_gnss": 1, "gnss_pb": 3, "gnss_pc": 6, "gnss_vb": 3, "gamma": 3,
                "tau_rvs": 1, "k_rvs": 1,
-               "wind": 2, "drag_mu": 2, "drag_c": 2, "baro_bias": 1}
+               "wind": 2, "drag_mu": 2, "drag_c": 2, "baro_bias": 1,
+               "heading_bias": 1}
 
 # Blocks whose dynamics couple through the navigation solution (F varies with it); they
 # come first in a layout. The others have constant dynamics and no coupling to these.
@@ -38,7 +40,8 @@ INS_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "mg")
 
 # INS error blocks: fed back into the navigation solution and reset after each update.
 FEEDBACK_BLOCKS = ("dr", "dv", "dv_h", "psi", "bg", "ba", "sg", "sa", "mg", "tau_gnss", "gamma",
-                   "tau_rvs", "k_rvs", "wind", "drag_mu", "drag_c", "baro_bias")
+                   "tau_rvs", "k_rvs", "wind", "drag_mu", "drag_c", "baro_bias",
+                   "heading_bias")
 
 
 class StateLayout:

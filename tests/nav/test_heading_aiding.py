@@ -14,13 +14,13 @@ from kns_service.nav.strapdown import NavState
 T_S = 530.0                              # in a turn (paper-gnss): banked
 
 
-def _filter(tr):
+def _filter(tr, heading=HeadingConfig(enabled=True)):
     t, dth, dv = tr.imu_increments(100.0, t_end_s=T_S + 1.0)
     k0 = int((T_S - 1.0) * 100)
     st = tr.state_at(t[k0:k0 + 1])
     nav = NavState.broadcast(NavState(st.lat_rad[0], st.lon_rad[0], st.h_m[0], st.v_n_mps[0],
                                       st.q_nb[0]), 1)
-    f = NavFilter(replace(FilterConfig(), heading=HeadingConfig(enabled=True)), nav, 0.01,
+    f = NavFilter(replace(FilterConfig(), heading=heading), nav, 0.01,
                   t0_s=t[k0])
     for k in range(k0, len(dth)):
         f.propagate(dth[k], dv[k], 0.01)
@@ -47,6 +47,16 @@ def test_heading_H_matches_finite_differences(paper_gnss_trajectory):
         col = H[0, 0, L["psi"].start + i]
         assert abs(fd - col) < 0.02 * max(1.0, abs(col)), (i, fd, col)
     assert np.abs(H[0, 0, L["psi"].start:L["psi"].start + 2]).max() > 0.02
+    # the bias state: feeding back -eps raises its error by eps
+    z = []
+    for sign in (1.0, -1.0):
+        f = _filter(paper_gnss_trajectory)
+        f.x[:, L["heading_bias"]] = -sign * eps
+        f.feedback()
+        z.append(heading_measurement(f, L, f.t_s, yaw_meas, HeadingConfig())[0])
+    fd = (z[0] - z[1])[0, 0] / (2 * eps)
+    assert fd == pytest.approx(H[0, 0, L["heading_bias"].start], abs=1e-6)
+    assert H[0, 0, L["heading_bias"].start] == -1.0
 
 
 def test_yaw_jacobian_matches_finite_differences_when_pitched(rng):
@@ -88,8 +98,35 @@ def test_heading_control_corrects_a_heading_error_at_its_interval(paper_gnss_tra
     # WHEN the true yaw comes at 10 Hz for 0.35 s: one update only (the interval)
     fused = [ctl.push(f, f.t_s + 0.1 * k, roll, pitch, true_yaw) for k in range(4)]
     assert fused == [True, False, False, False] and ctl.updates == 1
-    # THEN the heading error is mostly removed (5 deg, sigma 6 against 1 deg)
+    # THEN the heading error is mostly removed (5 deg, sigma 6 against 1 deg white and the
+    # bias's 3 deg: 78 % of it)
     err = np.angle(np.exp(1j * (quat_to_euler(f.ins.state.q_nb)[0][2] - true_yaw)))
-    assert abs(np.degrees(err)) < 0.5
+    assert abs(np.degrees(err)) < 1.5
     # AND tilted beyond max_tilt_deg nothing is fused
     assert not ctl.push(f, f.t_s + 5.0, np.radians(65.0), 0.0, true_yaw)
+
+
+@pytest.mark.parametrize("bias_sigma_deg, learnt", [(3.0, True), (0.0, False)])
+def test_a_biased_autopilot_yaw_is_learnt_not_followed(paper_gnss_trajectory, bias_sigma_deg,
+                                                       learnt):
+    """GIVEN the INS heading right and known (0.2 deg, as GNSS makes it) and the autopilot's
+    yaw 3 deg off the truth, WHEN 30 of its yaws are fused, THEN with the bias state the
+    bias is learnt (within 0.5 deg of 3) and the heading stays within 0.2 deg; without it
+    (bias sigma 0) the heading is pulled more than a degree towards the biased yaw."""
+    cfg = HeadingConfig(enabled=True, sigma_deg=1.0, bias_sigma_deg=bias_sigma_deg, min_interval_s=0.0,
+                        max_tilt_deg=60.0)
+    f = _filter(paper_gnss_trajectory, cfg)
+    i = f.layout["psi"].start + 2
+    f.P[:, i, :] = f.P[:, :, i] = 0.0
+    f.P[:, i, i] = np.radians(0.2) ** 2
+    true_yaw = quat_to_euler(f.ins.state.q_nb)[0][2]
+    roll, pitch, _ = quat_to_euler(f.ins.state.q_nb)[0]
+    ctl = HeadingControl(cfg)
+    for k in range(30):
+        assert ctl.push(f, f.t_s, roll, pitch, true_yaw + np.radians(3.0))
+    err_deg = np.degrees(np.angle(np.exp(1j * (quat_to_euler(f.ins.state.q_nb)[0][2] - true_yaw))))
+    if learnt:
+        assert abs(err_deg) < 0.2
+        assert np.degrees(f.est.extra["heading_bias"][0, 0]) == pytest.approx(3.0, abs=0.5)
+    else:
+        assert err_deg > 1.0
