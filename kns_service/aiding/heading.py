@@ -36,8 +36,8 @@ class HeadingConfig:
     enabled: bool = param(False, doc="fuse the autopilot's yaw (ATTITUDE) as a heading "
                                      "measurement (the FC link must take 'attitude')")
     sigma_deg: float = param(3.0, min=0.01, max=90.0, unit="deg",
-                             doc="1 sigma of the autopilot's yaw about the true heading plus "
-                                 "its bias, taken as white at min_interval_s (its filter's "
+                             doc="1 sigma of the autopilot's yaw, less its bias, about the true "
+                                 "heading, taken as white at min_interval_s (its filter's "
                                  "lag in turns, the ATTITUDE's stamping)")
     bias_sigma_deg: float = param(3.0, min=0.0, max=180.0, unit="deg",
                                   doc="initial 1 sigma of the bias of the autopilot's yaw "
