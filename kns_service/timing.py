@@ -68,9 +68,9 @@ class ClockModel:
     device time.
 
     A restart is declared from the device clock itself, never from lateness: the device
-    time going back by more than ``jump_s``, or advancing more than the receive time
-    explains (``(x - x_max) * rate - (y - y(x_max)) > jump_s``: the device clock was
-    set forward). A sample that arrives late -- a stalled link, a starved process, kernel
+    time going back by more than ``jump_s``, or a sample arriving more than ``jump_s``
+    earlier than the envelope predicts for its device time (``envelope(x) - y > jump_s``:
+    the device clock was set forward). A sample that arrives late -- a stalled link, a starved process, kernel
     buffering, then a burst -- only sits above the envelope; one that arrives earlier than
     the envelope predicts becomes its new anchor.
     """
@@ -121,7 +121,10 @@ class ClockModel:
         if self._n:
             x, y = t_dev_s - self._x0, t_mono_s - self._y0
             step = x - self._x_max
-            unexplained = step * self.rate - (y - self._y_at_x_max)
+            # against the envelope, not against the arrival of the newest device time: that
+            # one may itself have come late (a receiver's stale fix sent on resuming after
+            # an outage), and the next on-time sample would look like a jump ahead
+            unexplained = self._envelope(x) - y
             why = ("went back" if step < -self.jump_s / self.rate
                    else "jumped ahead of its receive times" if unexplained > self.jump_s
                    else "")

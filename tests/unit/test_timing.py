@@ -66,6 +66,23 @@ def test_clock_model_restarts_on_jumps_and_keeps_its_rate(rng):
     assert m.restarts == 2
 
 
+def test_a_stale_fix_on_resuming_is_late_not_a_reason_to_restart():
+    """GIVEN 5 Hz fixes on a real-time clock, then a 60 s outage; on resuming the receiver
+    first sends one stale fix (the epoch after its last one, 60 s late -- ArduPilot SITL's
+    passed-through GNSS does), then on-time fixes again. THEN no restart: the stale fix is
+    late (above the envelope), the next one on time."""
+    m = ClockModel("gnss", jump_s=1.0)
+    for k in range(100):
+        m.observe(300000.0 + 0.2 * k, 50.0 + 0.2 * k + 1e-3)
+    last = 300000.0 + 0.2 * 99
+    t_resume = 50.0 + 0.2 * 99 + 60.0
+    assert not m.observe(last + 0.2, t_resume)                  # the stale fix
+    for k in range(1, 20):                                      # on time again
+        assert not m.observe(last + 60.0 + 0.2 * k, t_resume + 0.2 * k + 1e-3)
+    assert m.restarts == 0
+    assert m.to_mono(last + 62.0) == pytest.approx(50.0 + 0.2 * 99 + 62.0 + 1e-3, abs=1e-3)
+
+
 def test_timesync_estimator_offset_and_rtt_gate():
     est = TimesyncEstimator(max_rtt_s=0.01)
     ts1 = 50_000_000_000                                  # our request at 50 s
