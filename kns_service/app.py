@@ -33,6 +33,8 @@ import gc
 import json
 import logging
 import math
+import signal
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -578,8 +580,6 @@ class App:
     def _interruptible(self, work: Callable[[], None]) -> None:
         """Run ``work`` (synchronous: the event loop, and with it its signal handlers, wait)
         so that SIGINT or SIGTERM stops it at once and asks the daemon to stop."""
-        import signal
-        import threading
         if threading.current_thread() is not threading.main_thread():
             work()
             return

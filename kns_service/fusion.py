@@ -584,7 +584,6 @@ class FusionCore:
         self._gsf = YawGsf(g, mon if keep_tilt and mon is not None and mon.levelled
                            else TiltFilter(g))
         self._divergences.clear()
-        self._gnss_suspect = False
         self._inconsistent_since.clear()
         self._announced.clear()
         self.modes.realigning(t_s, why)

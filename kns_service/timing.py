@@ -70,9 +70,9 @@ class ClockModel:
     A restart is declared from the device clock itself, never from lateness: the device
     time going back by more than ``jump_s``, or a sample arriving more than ``jump_s``
     earlier than the envelope predicts for its device time (``envelope(x) - y > jump_s``:
-    the device clock was set forward). A sample that arrives late -- a stalled link, a starved process, kernel
-    buffering, then a burst -- only sits above the envelope; one that arrives earlier than
-    the envelope predicts becomes its new anchor.
+    the device clock was set forward). A sample that arrives late -- a stalled link, a
+    starved process, kernel buffering, then a burst -- only sits above the envelope; one
+    that arrives earlier than the envelope predicts becomes its new anchor.
     """
 
     def __init__(self, name: str, *, tau_s: float = 30.0, rise_s_per_s: float = 1e-4,
@@ -96,7 +96,6 @@ class ClockModel:
         self._n = 0
         self._w = self._mx = self._my = self._cxx = self._cxy = 0.0
         self._x_max = -math.inf
-        self._y_at_x_max = 0.0               # receive time of the newest device time
         self._y_last = 0.0
         self._xc = self._yc = 0.0
         self._bins: deque = deque(maxlen=self._n_bins)   # fastest (x, y) of each closed bin
@@ -154,7 +153,7 @@ class ClockModel:
         if not self._n or y <= self._envelope(x):
             self._xc, self._yc = x, y
         if x > self._x_max:
-            self._x_max, self._y_at_x_max = x, y
+            self._x_max = x
         self._n += 1
         return restarted
 
