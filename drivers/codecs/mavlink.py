@@ -308,7 +308,8 @@ class MavlinkCodec:
         if fix_type < mavlink.GPS_FIX_TYPE_2D_FIX or t_dev_s <= 0.0:
             return False
         if self._last_fix_t_s.get(src) == t_dev_s:
-            self.counters.reject(src, Reason.DUPLICATE)
+            self.counters.reject(src, Reason.DUPLICATE,
+                                 expected="the autopilot sent its last fix again (its stream phase slipped)")
             return True
         self._last_fix_t_s[src] = t_dev_s
         return False

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import pytest
@@ -134,17 +135,21 @@ def test_gps_raw_int_without_alt_ellipsoid_uses_msl_plus_undulation():
     assert f.v_ned_mps[:2] == pytest.approx((-10.0, 0.0), abs=1e-9)
 
 
-def test_a_fix_sent_again_is_a_duplicate_not_a_frozen_receiver():
+def test_a_fix_sent_again_is_a_duplicate_not_a_frozen_receiver(caplog):
     # ArduPilot re-sends GPS_RAW_INT when its stream phase slips: same time_usec, new seq
     tx = Sender()
     fix = [1_000_000, 3, 473_000_000, 85_000_000, 500_000, 90, 150, 1000, 9000, 12]
     frames = [tx.frame("gps_raw_int", *fix), tx.frame("gps_raw_int", *fix)]
     fix[0] += 200_000
     frames.append(tx.frame("gps_raw_int", *fix))
-    out, codec = decode(b"".join(frames))
+    with caplog.at_level(logging.INFO, logger="drivers.counters"):
+        out, codec = decode(b"".join(frames))
     assert [f.t_device_s for f in out] == [1.0, 1.2]
     assert codec.counters.get("fc/GPS_RAW_INT", Reason.DUPLICATE) == 1
     assert codec.counters.get("fc", Reason.DUPLICATE) == 0        # not a repeated frame
+    # normal autopilot behaviour: said at info level, not a warning in a nominal flight
+    (rec,) = [r for r in caplog.records if "duplicate" in r.getMessage()]
+    assert rec.levelno == logging.INFO and "sent its last fix again" in rec.getMessage()
 
 
 def test_gps_raw_int_unknown_speed_gives_no_velocity():

@@ -179,12 +179,14 @@ def test_mavlink_streams_rates_units_and_timestamps():
     # rates the emulator reports, device time and wall time
     sent = report["sent"]
     assert sent["HIGHRES_IMU"]["rate_device_hz"] == pytest.approx(100.0, rel=1e-3)
-    # wall rates from the first and last send: a stall at either end of 33 GNSS messages
-    # moves it by several % on a loaded machine
-    assert sent["HIGHRES_IMU"]["rate_wall_hz"] == pytest.approx(100.0 * speedup, rel=0.05)
+    # wall rates from the first and last send only (the pace itself: the slope above): a
+    # stall of up to the 0.2 s allowed above at either end moves them by that over the
+    # flight's wall duration
+    stall_rel = 2 * 0.2 / (t_end / speedup)
+    assert sent["HIGHRES_IMU"]["rate_wall_hz"] == pytest.approx(100.0 * speedup, rel=stall_rel)
     for name, hz in (("DISTANCE_SENSOR", 10.0), ("OPTICAL_FLOW", 10.0), ("GPS_INPUT", 1.0)):
         assert sent[name]["rate_device_hz"] == pytest.approx(hz, rel=1e-3)
-        assert sent[name]["rate_wall_hz"] == pytest.approx(hz * speedup, rel=0.1 if hz > 1 else 0.25)
+        assert sent[name]["rate_wall_hz"] == pytest.approx(hz * speedup, rel=stall_rel if hz > 1 else 0.25)
 
     # HEARTBEAT and SYSTEM_TIME at 1 Hz of the device clock; the flight controller's identity
     hb = [m for _, m in peer.of_type("HEARTBEAT")]
