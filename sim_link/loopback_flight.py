@@ -31,9 +31,11 @@ LOOPBACK = shipped_dir() / "loopback.toml"
 LOOPBACK_PORTS = {"fc": 14550, "imu": 14560, "rvs": 14561, "gnss": 14562}
 
 
-def fault_flight_scenario(motion_s: float = 185.0):
+def fault_flight_scenario(motion_s: float | None = None):
     """paper-rvs shortened (the fault matrix's flight): its vehicle, sensors and terrain, a
-    take-off run to 45 m/s and alternating 90 deg turns and cruise, GNSS all along."""
+    take-off run to 45 m/s and alternating 90 deg turns and cruise, GNSS all along;
+    ``motion_s`` of motion (the plan cut to the segments that end within it, cruise after
+    them), None: the whole plan (240 s)."""
     from dataclasses import replace
 
     from .scenario import load_scenario
@@ -42,7 +44,10 @@ def fault_flight_scenario(motion_s: float = 185.0):
     turns = (Segment("turn", bank_deg=30.0, heading_change_deg=90.0), Segment("cruise", duration_s=10.0),
              Segment("turn", bank_deg=30.0, heading_change_deg=-90.0), Segment("cruise", duration_s=10.0))
     segs = (Segment("accelerate", to_speed_mps=45.0, duration_s=20.0),) + turns * 4
-    traj = replace(scn.trajectory, segment=segs, duration_s=motion_s, heading_deg=0.0)
+    traj = replace(scn.trajectory, segment=segs, duration_s=motion_s or 1.0, heading_deg=0.0)
+    # duration_s only pads a shorter plan: the segments that end within motion_s
+    while motion_s is not None and len(traj.segment) > 1 and traj.build().duration_s > motion_s:
+        traj = replace(traj, segment=traj.segment[:-1])
     tl = replace(scn.timeline, gnss_on_s=0.0, gnss_lost_s=None)
     return replace(scn, name="paper-rvs-faults", trajectory=traj, timeline=tl)
 

@@ -19,7 +19,7 @@ OVERRIDES = {"fusion": {"alignment": {"static_s": 10.0}}}
 
 
 def test_daemon_refuses_a_drag_off_and_says_so(tmp_path):
-    r = fly(fault_flight_scenario(185.0), tmp_path, speedup=SPEEDUP, hold_s=HOLD_S,
+    r = fly(fault_flight_scenario(), tmp_path, speedup=SPEEDUP, hold_s=HOLD_S,
             faults=(Fault("gnss_drag_off", ONSET_S, SPOOF_S, value=RATE_MPS),),
             overrides=OVERRIDES, timeout_s=300.0, pace_lag_s=1.0)
     assert r.returncode == 0, r.log[-3000:]

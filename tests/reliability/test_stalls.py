@@ -33,7 +33,7 @@ CATCH_UP_STALLS = 5.0                                 # resumed within this many
 
 def test_link_stalls_are_lateness_not_clock_restarts(tmp_path):
     faults = tuple(Fault("burst", t, 0.05, value=hold) for t, hold in STALLS)
-    r = fly(fault_flight_scenario(175.0), tmp_path, speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
+    r = fly(fault_flight_scenario(), tmp_path, speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
             overrides={"fusion": {"alignment": {"static_s": 10.0}},
                        "output": {"global_position_rate_hz": 50.0}}, timeout_s=150.0)
     assert r.returncode == 0, r.log[-3000:]
