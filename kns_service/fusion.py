@@ -699,8 +699,13 @@ class FusionCore:
             self.rvs.altitude(self.filter, t_s, np.array([s.height_m]), np.array([True]),
                               gnss_active)
             return
+        restores = int(self.spoof.calibration_restores[0])
         fused = self.rvs.doppler(self.filter, t_s, np.array([s.vx_a_mps]),
                                  np.array([s.vz_a_mps]), np.array([True]), gnss_active)
+        if self.spoof.calibration_restores[0] != restores:
+            self.notices.append((t_s, "info", (
+                f"Doppler calibration put back to its value before the spoofing's "
+                f"estimated onset ({self.spoof.onset_s[0]:.1f} s)")))
         if fused[0]:
             self.modes.rvs_fused(t_s)
 

@@ -52,6 +52,8 @@ class RvsControl:
         use = self._use(valid, gnss_active)
         if not use.any():
             return use
+        if self.monitor is not None:
+            self.monitor.calibration(filt, t_s)
         z, H, R, speed_ok = doppler_measurement(filt, filt.layout, t_s, vx_a_mps, vz_a_mps,
                                                 self.cfg.doppler)
         if self.monitor is not None:

@@ -20,6 +20,10 @@ Two tests, each naming its evidence and its estimated onset:
   ``g`` was below 2 (its mean) before the alarm, less a window. Armed only after GNSS has
   been fused ``arm_after_s`` since its last acquisition (the aid's calibration settles).
 
+At a detection 10 s or more after its onset the Doppler's calibration, which a spoof below
+the gates pulls while GNSS is fused, is put back to its value before the onset
+(:meth:`SpoofMonitor.calibration`).
+
 A suspected receiver is refused (not fused, not reset onto) until its fixes agree with the
 INS for ``readmit_s`` without a break: each inside the gates, and the weighted mean of their
 horizontal velocity innovations (the same test as the pull's) below its 99 % quantile -- a
@@ -27,6 +31,7 @@ slow drag-off passes every gate but keeps a mean.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +47,15 @@ WITNESS_AIDS = ("Doppler velocity",)
 MEAN_G = 2.0                       # mean of chi-square(2): "no pull" level for the onset
 READMIT_G = float(chdtri(2, 0.01))   # 9.2: the refused fixes' velocity mean is no pull
 INDEPENDENT_AID_MAX_AGE_S = 2.0    # an aid counts while its latest update is this recent
+# the Doppler's calibration, learnt against GNSS: a spoof below the gates pulls it too, so
+# at a detection it is put back to its value at the estimated onset (kept every
+# CALIBRATION_PERIOD_S for CALIBRATION_HISTORY_S)
+CALIBRATION_BLOCKS = ("gamma", "tau_rvs", "k_rvs")
+CALIBRATION_PERIOD_S = 1.0
+CALIBRATION_HISTORY_S = 600.0
+# a detection this soon after its onset leaves the calibration as it is: it is learnt over
+# minutes, seconds of a spoof have not moved it (and decoupling it would lose information)
+CALIBRATION_PULL_MIN_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -131,6 +145,9 @@ class SpoofMonitor:
         self._refused = _Pull(batch)                   # the refused fixes' velocity mean
         self._threshold = cfg.threshold
         self.g_max = np.zeros(batch)                   # largest pull statistic seen (tuning)
+        self._calibrations: deque = deque()            # (t_s, values, variances) by block
+        self._restore = np.zeros(batch, bool)          # detected: the onset's calibration due
+        self.calibration_restores = np.zeros(batch, int)
 
     # --- what the controls report -------------------------------------------------------
     def gnss_acquired(self, t_s: float, mask) -> None:
@@ -165,6 +182,37 @@ class SpoofMonitor:
                 self._declare(b, t_s, p.quiet_s[b] - self.cfg.window_s, (
                     f"the {EVIDENCE_NAMES.get(name, name)} disagrees with GNSS by "
                     f"{speed[b]:.2f} m/s towards {az[b]:.0f} deg"))
+
+    def calibration(self, filt, t_s: float) -> None:
+        """Keep the history of ``filt``'s Doppler calibration (CALIBRATION_BLOCKS); where a
+        detection came CALIBRATION_PULL_MIN_S or more after its onset, put back the
+        calibration of the latest time before the onset, with the larger of that time's
+        and the current variances, decoupled from the other states
+        (NavFilter.restore_estimates)."""
+        blocks = [b for b in CALIBRATION_BLOCKS if b in filt.layout]
+        if not (self.cfg.enabled and blocks):
+            return
+        hist = self._calibrations
+        if self._restore.any() and hist:
+            times = np.array([h[0] for h in hist])
+            k = np.searchsorted(times, self.onset_s, side="right") - 1
+            due = self._restore & (k >= 0) & (t_s - self.onset_s >= CALIBRATION_PULL_MIN_S)
+            values = {n: filt.est.extra[n].copy() for n in blocks}
+            variances = {n: np.zeros_like(values[n]) for n in blocks}
+            for b in np.flatnonzero(due):
+                _, v, var = hist[k[b]]
+                for n in blocks:
+                    values[n][b], variances[n][b] = v[n][b], var[n][b]
+            filt.restore_estimates(due, values, variances)
+            self.calibration_restores += due
+        self._restore[:] = False
+        if not hist or t_s - hist[-1][0] >= CALIBRATION_PERIOD_S:
+            L = filt.layout
+            hist.append((t_s, {n: filt.est.extra[n].copy() for n in blocks},
+                         {n: np.diagonal(filt.P[:, L[n], L[n]], axis1=1, axis2=2).copy()
+                          for n in blocks}))
+            while t_s - hist[0][0] > CALIBRATION_HISTORY_S:
+                hist.popleft()
 
     def refused_fixes(self, t_s: float, first_refused_s, mask, aid: list) -> None:
         """GNSS epochs refused by the gate ``suspect_after`` times in a row, the first at
@@ -223,6 +271,7 @@ class SpoofMonitor:
         if not np.isfinite(self.detected_s[b]):
             self.detected_s[b] = t_s
         self.detections[b] += 1
+        self._restore[b] = True
         self.evidence[b] = evidence
         self._agree_since[b] = np.nan
         self._refused.reset(np.arange(self.B) == b)

@@ -451,6 +451,22 @@ class NavFilter:
         idx = np.arange(sl.start, sl.stop)
         self.P[:, idx, idx] += np.broadcast_to(np.asarray(sigma, float) ** 2, idx.shape)
 
+    def restore_estimates(self, mask, values: dict, variances: dict) -> None:
+        """Set the estimates of ``est.extra`` blocks (name -> (B, k) values, in the block's
+        unit) where ``mask`` (B,) and decouple them from the other states, each variance
+        the larger of ``variances`` (name -> (B, k)) and the current one: what was learnt
+        since those values is discarded, not trusted."""
+        m = np.flatnonzero(np.asarray(mask, bool))
+        for name, v in values.items():
+            idx = np.arange(self.layout[name].start, self.layout[name].stop)
+            self.est.extra[name][m] = v[m]
+            var = np.maximum(self.P[m][:, idx, idx], variances[name][m])
+            rows = self.P[m]
+            rows[:, idx, :] = 0.0
+            rows[:, :, idx] = 0.0
+            rows[:, idx, idx] = var
+            self.P[m] = rows
+
     def turn_heading(self, d_psi_rad) -> None:
         """Turn the solution by ``d_psi_rad`` (B,) about the navigation frame's down axis
         (a heading aligned from outside the filter): the attitude, the velocity and the

@@ -1,11 +1,14 @@
 """The spoofing monitor alone: its pull statistic is chi-square(2) on white innovations and
 stays quiet at its false-alarm level, finds a level-frame velocity pull, refuses runs of
-gated fixes only with an independent aid, and re-admits GNSS after it agrees long enough."""
+gated fixes only with an independent aid, re-admits GNSS after it agrees long enough, and
+puts back the Doppler calibration of a detection's onset."""
 import re
 
 import numpy as np
 
 from kns_service.aiding.spoofing import SpoofConfig, SpoofMonitor
+from kns_service.nav.filter import FilterConfig, NavFilter
+from kns_service.nav.strapdown import NavState
 
 SIGMA = 0.27                 # Doppler 1-sigma at 60 m/s, m/s
 RATE_HZ = 10.0
@@ -96,3 +99,32 @@ def test_a_slow_drag_inside_the_gates_is_not_readmitted():
         dv = np.array([[0.0, 0.1]]) + 0.05 * rng.standard_normal((1, 2))
         mon.gnss_agreement(float(t), np.array([True]), np.array([True]), dv, S_GNSS)
     assert mon.suspected[0] and mon.readmissions[0] == 0
+
+
+def test_a_detection_puts_back_the_doppler_calibration_of_its_onset():
+    # GIVEN a filter whose Doppler misalignment was 0.01 rad until 10 s, then pulled by a
+    # spoof below the gates (0.1 mrad/s), the monitor keeping its history
+    nav = NavState.broadcast(NavState(np.radians(56.3), np.radians(44.0), 200.0,
+                                      np.array([45.0, 0.0, 0.0]), np.array([1.0, 0, 0, 0])), 3)
+    filt = NavFilter(FilterConfig(), nav, 0.01)
+    gamma = filt.layout["gamma"]
+    filt.P[:, gamma.start, 0] = filt.P[:, 0, gamma.start] = 1e-3     # learnt correlations
+    mon = SpoofMonitor(SpoofConfig(arm_after_s=0.0), 3)
+    for k in range(400):
+        t = k / RATE_HZ
+        filt.est.extra["gamma"][:] = 0.01 + 1e-4 * max(t - 10.0, 0.0)
+        mon.calibration(filt, t)
+    var_before = filt.P[1, gamma, gamma].copy()
+    # WHEN realization 1 is found spoofed, the first refused fix at 10 s
+    mon.refused_fixes(40.0, np.full(3, 10.0), np.array([False, True, False]),
+                      [None, "Doppler velocity", None])
+    mon.calibration(filt, 40.1)
+    # THEN its calibration is that of the onset, decoupled, no more certain than before;
+    # the others keep theirs
+    g = filt.est.extra["gamma"]
+    np.testing.assert_allclose(g[1], 0.01 + 1e-4 * 0.0, atol=1.1e-4)   # within a snapshot
+    np.testing.assert_allclose(g[[0, 2]], 0.01 + 1e-4 * 29.9)
+    assert filt.P[1, gamma.start, 0] == 0.0 and filt.P[0, gamma.start, 0] == 1e-3
+    assert (np.diag(filt.P[1, gamma, gamma]) >= np.diag(var_before)).all()
+    assert np.allclose(filt.P[1], filt.P[1].T)
+    assert mon.calibration_restores.tolist() == [0, 1, 0]
