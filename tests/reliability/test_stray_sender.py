@@ -78,7 +78,7 @@ def test_a_stray_sender_gets_nothing_and_moves_nothing(tmp_path):
     ports = {k: free_udp_port() for k in LOOPBACK_PORTS}
     stray = Stray(ports["fc"])
     stray.start()
-    r = fly(fault_flight_scenario(100.0), tmp_path, speedup=5.0, hold_s=12.0, ports=ports,
+    r = fly(fault_flight_scenario(), tmp_path, speedup=5.0, hold_s=12.0, ports=ports,
             overrides={"fusion": {"alignment": {"static_s": 10.0}},
                        "output": {"global_position_rate_hz": 50.0}}, timeout_s=300.0, pace_lag_s=1.0)
     stray.join(STRAY_S + 10.0)
