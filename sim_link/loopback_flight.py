@@ -44,10 +44,12 @@ def fault_flight_scenario(motion_s: float | None = None):
     turns = (Segment("turn", bank_deg=30.0, heading_change_deg=90.0), Segment("cruise", duration_s=10.0),
              Segment("turn", bank_deg=30.0, heading_change_deg=-90.0), Segment("cruise", duration_s=10.0))
     segs = (Segment("accelerate", to_speed_mps=45.0, duration_s=20.0),) + turns * 4
-    traj = replace(scn.trajectory, segment=segs, duration_s=motion_s or 1.0, heading_deg=0.0)
-    # duration_s only pads a shorter plan: the segments that end within motion_s
-    while motion_s is not None and len(traj.segment) > 1 and traj.build().duration_s > motion_s:
-        traj = replace(traj, segment=traj.segment[:-1])
+    if motion_s is not None:
+        # duration_s only pads a shorter plan: keep the segments that end within motion_s
+        ends = [t1 for _, _, t1 in replace(scn.trajectory, segment=segs).build().segment_times]
+        segs = segs[:max(1, sum(t1 <= motion_s for t1 in ends[:len(segs)]))]
+    traj = replace(scn.trajectory, segment=segs, duration_s=1.0 if motion_s is None else motion_s,
+                   heading_deg=0.0)
     tl = replace(scn.timeline, gnss_on_s=0.0, gnss_lost_s=None)
     return replace(scn, name="paper-rvs-faults", trajectory=traj, timeline=tl)
 

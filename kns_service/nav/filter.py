@@ -42,6 +42,8 @@ FULL_BLOCKS = ("dr", "dv", "psi", "bg", "ba", "tau_gnss", "gnss_pb", "gnss_pc", 
 PAPER_RVS_BLOCKS = ("gamma", "tau_rvs")
 FULL_RVS_BLOCKS = ("gamma", "tau_rvs", "k_rvs")
 DRAG_BLOCKS = ("wind", "drag_mu", "drag_c")
+# the blocks whose estimates live in ``SensorEstimates.extra`` (name -> (B, size))
+EXTRA_BLOCKS = ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS + ("baro_bias", "heading_bias")
 
 
 @dataclass(frozen=True)
@@ -436,7 +438,7 @@ class NavFilter:
             e.accel_scale = e.accel_scale + x[:, L["sa"]]
         if "tau_gnss" in L:
             e.tau_gnss_s = e.tau_gnss_s + x[:, L["tau_gnss"]][:, 0]
-        for name in ("mg", "gamma", "tau_rvs", "k_rvs") + DRAG_BLOCKS + ("baro_bias", "heading_bias"):
+        for name in EXTRA_BLOCKS:
             if name in L:
                 e.extra[name] = e.extra[name] + x[:, L[name]]
         if "mg" in L:
