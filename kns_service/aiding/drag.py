@@ -51,6 +51,10 @@ class DragConfig:
                                      doc="constant part c (thrust axis vs IMU axes)")
     wind_sigma_mps: float = param(3.0, min=0.0, unit="m/s", doc="initial wind, per axis")
     wind_psd_m2ps3: float = param(0.01, min=0.0, unit="(m/s)^2/s", doc="wind random walk")
+    learn_max_sigma_mps: float = param(1.0, min=0.0, unit="m/s",
+                                       doc="mu is corrected only while the horizontal "
+                                           "velocity is known to this (1 sigma, root sum "
+                                           "of north and east); beyond, considered only")
     min_height_m: float = param(1.0, min=0.0, unit="m",
                                 doc="airborne (fused) while this far above the alignment "
                                     "height; judged only while the height is GNSS-aided")
@@ -120,4 +124,10 @@ class DragControl:
         _, dv_c = filt.compensate(np.zeros((1, 3)), dv[None], T)
         z, H, R = drag_measurement(filt, filt.layout, t_mid, dv_c / T, self.cfg)
         self.updates += 1
-        return bool(filt.apply_update("drag", z, H, R).accepted[0])
+        # the model measures mu times the air velocity: with the velocity poorly known (a
+        # long GNSS outage) a velocity error is explained away by shrinking mu, and the
+        # drag then no longer holds the velocity (seen: mu_y 0.21 -> 0.01 /s, sigma 0.01)
+        dv_ne = filt.layout["dv"].start + np.arange(2)
+        sigma_v = np.sqrt(filt.P[0, dv_ne, dv_ne].sum())
+        frozen = ("drag_mu",) if sigma_v > self.cfg.learn_max_sigma_mps else ()
+        return bool(filt.apply_update("drag", z, H, R, frozen=frozen).accepted[0])

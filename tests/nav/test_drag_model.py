@@ -110,3 +110,28 @@ def test_drag_calibration_carries_over_a_restart_but_not_the_wind(paper_gnss_tra
     assert np.allclose(g.est.extra["drag_c"], [0.05, -0.1])
     i = g.layout["drag_mu"].start
     assert np.isclose(np.sqrt(g.P[0, i, i]), stored["drag_mu"]["sigma"][0])
+
+
+@pytest.mark.parametrize("sigma_v_mps,learns", [(0.1, True), (3.0, False)])
+def test_drag_coefficients_learnt_only_while_the_velocity_is_known(
+        paper_gnss_trajectory, sigma_v_mps, learns):
+    """mu is corrected while the horizontal velocity is known to learn_max_sigma_mps; beyond
+    (a long outage), the update considers it without moving it or its variance."""
+    f = _filter(paper_gnss_trajectory)
+    dv = f.layout["dv"].start + np.arange(2)
+    f.P[0, dv, :] = f.P[0, :, dv] = 0.0
+    f.P[0, dv, dv] = sigma_v_mps**2 / 2.0
+    mu = f.layout["drag_mu"]
+    mu0, var0 = f.est.extra["drag_mu"].copy(), np.diag(f.P[0])[mu].copy()
+    ctl = DragControl(DragConfig(enabled=True, sigma_mps2=0.2, learn_max_sigma_mps=1.0),
+                      h0_m=float(f.ins.state.h_m[0]) - 50.0)
+    steps = int(round(WINDOW_S / 0.01))
+    for _ in range(steps):
+        ctl.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=True)
+    assert ctl.updates == 1
+    moved = np.abs(f.est.extra["drag_mu"] - mu0).max()
+    shrunk = (var0 - np.diag(f.P[0])[mu]).max()
+    if learns:
+        assert moved > 1e-4 and shrunk > 1e-6
+    else:
+        assert moved == 0.0 and shrunk == pytest.approx(0.0, abs=1e-15)

@@ -6,7 +6,8 @@ WHEN each is replayed with default settings (as `kns replay LOG` does)
 THEN the gap is not bridged but re-aligned: one re-alignment, counted, in reset_counter,
 the covariance reset to the initial one (the horizontal sigma after it as at the first
 alignment, above the one before), the tilt against the autopilot 5 deg rms or less over the whole log, the gap and
-the headings' sources in the warnings; the PX4 log exits 2 and its summary.json says why.
+the headings' sources in the warnings; an outage 30 s of GNSS after the re-alignment ends
+within 2 sigma of the GPS; the PX4 log exits 2 and its summary.json says why.
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ import pytest
 
 from drivers.logs import read_log
 from kns_service.cli import main
-from kns_service.logreplay import DEFAULT_PROFILE, ReplayOptions, load_fusion_config, replay_log
+from kns_service.logreplay import (DEFAULT_PROFILE, Outage, ReplayOptions, load_fusion_config,
+                                   replay_log)
 
 LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
 GAP_LOG = LOGS / "arducopter-3.3dev-loiter-rtl-gap.bin"
@@ -48,6 +50,18 @@ def test_gap_in_flight_is_realigned_and_tilt_holds():
     assert s["reached_end"] and not s["failures"]
     assert any("IMU gap" in w for w in s["warnings"])
     assert sum(w.startswith("heading from ") for w in s["warnings"]) == 2
+
+
+@pytest.mark.skipif(not GAP_LOG.exists(), reason="shared logs not present")
+def test_outage_soon_after_a_realignment_is_honest():
+    """Re-aligned at 59 s inside an outage (54-84 s), 30 s of GNSS, outage 114-144 s: the
+    rotor-drag coefficients, still loosely known, are not re-learnt from the drifting
+    velocity (they were: mu_y -> 0.01 1/s, 421 m off with a sigma of 117 m)."""
+    opts = ReplayOptions(outages=(Outage(54.0, 30.0), Outage(114.0, 30.0)))
+    r = replay_log(read_log(GAP_LOG), load_fusion_config(DEFAULT_PROFILE), opts)
+    o = r.outages[1]
+    assert o.kns_drift_h_m < 60.0 and o.kns_drift_h_m < 0.1 * o.dr_drift_h_m, o.as_dict()
+    assert o.kns_drift_h_m <= 2.0 * o.kns_sigma_h_m, o.as_dict()
 
 
 @pytest.mark.skipif(not NO_GNSS.exists(), reason="shared logs not present")
