@@ -141,7 +141,8 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     ``autopilot``: the autopilot's yaw at the moment the core aligns, from the log's
     attitude records given to the core as :class:`AttitudeReference` samples, which it uses
     as a compass only: its tilt is its own, also in motion); the tilt filter's
-    forward-motion model off for multirotors; with a note of what was set."""
+    forward-motion model off for multirotors; the scale-factor states on for fixed-wings;
+    with a note of what was set."""
     rate = (float(np.clip(imu_rate_hz, *_IMU_RATE_RANGE_HZ)) if np.isfinite(imu_rate_hz)
             else cfg.imu_rate_hz)
     note = {"imu_rate_hz": rate, "heading": options.heading}
@@ -170,6 +171,12 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     if vehicle == "multirotor":            # a multirotor need not move along its nose
         align = replace(align, gsf=replace(align.gsf, forward_motion=False))
     fcfg = replace(fcfg, drag=replace(fcfg.drag, enabled=drag))
+    # a fixed-wing turns for minutes at a time: a gyro scale error times the turn rate
+    # is then a steady rate error, which without the scale states the bias states take
+    # (and carry wrongly into the next turn); in a hover the scales are not observable
+    if vehicle == "fixed_wing" and fcfg.mode == "full" and not fcfg.scale_factors:
+        fcfg = replace(fcfg, scale_factors=True)
+    note["scale_factors"] = fcfg.scale_factors
     return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note
 
 
