@@ -486,7 +486,8 @@ class FusionCore:
         lat, lon, h = self._position0
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
                         np.asarray(q_nb, float).reshape(1, 4))
-        self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s)
+        self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s,
+                                sampled_rates=True)
         if self.prior:
             self.warm_started = calibration.apply(self.filter, self.prior)
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"

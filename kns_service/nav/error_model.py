@@ -227,6 +227,37 @@ def rate_attitude_psd(layout: StateLayout, cfg: ErrorModelConfig, C_nb, omega_ib
     return np.einsum("bij,bj->bi", C_nb * C_nb, q_b)
 
 
+class SamplingError:
+    """Variance (B, 3) per body axis, accumulated over IMU steps, of what integrating
+    sampled rates misses between samples: the trapezoidal rule's error over a step of dt,
+    dt^3 |x''| / 12, with x'' the second difference of the samples over dt^2, so
+    (dt |x_k - 2 x_k-1 + x_k-2| / 12)^2 per step for the angle (x = rate, rad) and the
+    velocity (x = specific force, m/s). Negligible at high IMU rates or smooth motion, it
+    dominates a 10 Hz IMU's manoeuvres."""
+
+    def __init__(self, batch: int):
+        self.var_theta = np.zeros((batch, 3))      # rad^2
+        self.var_v = np.zeros((batch, 3))          # (m/s)^2
+        self._prev = None                          # (rate, force) of the last two samples
+
+    def push(self, dtheta_b_rad, dv_b_mps, dt_s: float) -> None:
+        """One IMU step's increments (B, 3)."""
+        w, f = dtheta_b_rad / dt_s, dv_b_mps / dt_s
+        prev = self._prev
+        if prev is not None and prev[1] is not None:
+            (w1, f1), (w2, f2) = prev
+            k = dt_s / 12.0
+            self.var_theta += (k * (w - 2.0 * w1 + w2)) ** 2
+            self.var_v += (k * (f - 2.0 * f1 + f2)) ** 2
+        self._prev = ((w, f), None if prev is None else prev[0])
+
+    def take(self):
+        """(var_theta, var_v) accumulated since the last take, then zeroed."""
+        out = self.var_theta, self.var_v
+        self.var_theta, self.var_v = np.zeros_like(out[0]), np.zeros_like(out[1])
+        return out
+
+
 def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):
     """Diagonal of the continuous noise PSD Qc, shape (n,)."""
     q = np.zeros(layout.n)

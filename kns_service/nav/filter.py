@@ -26,7 +26,7 @@ from . import earth
 from .consistency import NisMonitor
 from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize,
                        quat_normalize_rows, quat_to_dcm, rotvec_to_quat_rows)
-from .error_model import (ErrorModelConfig, continuous_F, misalignment_matrix, noise_psd,
+from .error_model import (ErrorModelConfig, SamplingError, continuous_F, misalignment_matrix, noise_psd,
                           rate_attitude_psd, static_transition)
 from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
 from .state_layout import StateLayout
@@ -150,7 +150,7 @@ class NavFilter:
     """Strapdown INS with a closed-loop error-state Kalman filter for B realizations."""
 
     def __init__(self, cfg: FilterConfig, nav0: NavState, imu_dt_s: float,
-                 t0_s: float = 0.0, history_s: float = 3.0):
+                 t0_s: float = 0.0, history_s: float = 3.0, sampled_rates: bool = False):
         self.cfg = cfg
         self.layout = StateLayout(cfg.blocks())
         self.ins = Strapdown(nav0)
@@ -189,6 +189,10 @@ class NavFilter:
         self._acc_t = 0.0
         self._acc_dth = np.zeros((B, 3))
         self._acc_dv = np.zeros((B, 3))
+        # an IMU of rate samples (MAVLink, logs), not increments: the full model's INS
+        # noise adds what integrating them misses between samples
+        self._sampling = (SamplingError(B) if sampled_rates and "dv" in self.layout
+                          and "psi" in self.layout else None)
         n_hist = int(np.ceil(history_s / imu_dt_s)) + 3
         self._hist_v = np.zeros((n_hist, B, 3))
         self._hist_f = np.zeros((n_hist, B, 3))
@@ -255,6 +259,11 @@ class NavFilter:
             q = np.empty((self.B, self.layout.n))
             q[:] = self.q_psd
             q[:, self.layout["psi"]] += rate_attitude_psd(self.layout, self.cfg.model, C_nb, w_b)
+        if self._sampling is not None:
+            C2 = C_nb * C_nb                     # diagonal of C diag(var) C^T, to the nav axes
+            var_th, var_v = self._sampling.var_theta, self._sampling.var_v
+            q[:, self.layout["psi"]] += np.einsum("bij,bj->bi", C2, var_th) / T
+            q[:, self.layout["dv"]] += np.einsum("bij,bj->bi", C2, var_v) / T
         return Phi, q
 
     def propagate_covariance(self) -> None:
@@ -267,6 +276,8 @@ class NavFilter:
         if key not in self._static_phi:
             self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
         self.x, self.P = predict_blocks(self.x, self.P, Phi, self._static_phi[key], q, T)
+        if self._sampling is not None:
+            self._sampling.take()
         self._acc_t = 0.0
         self._acc_dth[:] = 0.0
         self._acc_dv[:] = 0.0
@@ -311,6 +322,8 @@ class NavFilter:
     def propagate(self, dtheta_b_rad, dv_b_mps, dt_s) -> NavState:
         """One IMU interval: compensation, mechanization, history, covariance when due."""
         dth, dv = self.compensate(dtheta_b_rad, dv_b_mps, dt_s)
+        if self._sampling is not None:
+            self._sampling.push(dth, dv, dt_s)
         s = self.ins.step(dth, dv, dt_s)
         self.t_s += dt_s
         _record(self._hist_i % len(self._hist_t), self.t_s, float(dt_s), s.lat_rad, s.lon_rad,

@@ -304,3 +304,30 @@ def test_compiled_history_entry_and_feedback_match_the_numpy_expressions(paper_g
     assert np.allclose(quat_to_dcm(f._hist_q[held]), R @ quat_to_dcm(hq0[held]), rtol=0,
                        atol=1e-14)
     assert np.allclose(f.est.accel_bias_mps2, 1e-3) and np.all(f.x == 0.0)
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.01])
+def test_sampling_error_is_the_trapezoid_error_of_sampled_rates(dt):
+    """SamplingError's per-step sigma equals the error the trapezoidal integration of rate
+    samples (RateIntegrator) makes on a quadratic rate; on a linear rate it is zero."""
+    from kns_service.nav.error_model import SamplingError
+    from kns_service.nav.strapdown import RateIntegrator
+    a = np.array([0.3, -0.2, 0.1])                       # rad/s^3 and m/s^4
+    t = np.arange(0.0, 12 * dt, dt)
+    for rate, err_per_step in ((lambda t: a * t**2, np.abs(a) * dt**3 / 6.0),
+                               (lambda t: 0.5 + a * t, np.zeros(3))):
+        integ, se = RateIntegrator(), SamplingError(1)
+        errs = []
+        for k, tk in enumerate(t):
+            dth, dv = integ.push(rate(tk), rate(tk), dt)
+            if k:                                       # (the first is rectangular)
+                se.push(dth[None], dv[None], dt)
+                exact = (a * (tk**3 - t[k - 1]**3) / 3.0 if err_per_step.any()
+                         else 0.5 * dt + a * (tk**2 - t[k - 1]**2) / 2.0)
+                errs.append(dth - exact)
+        var_th, var_v = se.take()
+        steps = len(t) - 3                 # the first two pushed have no second difference
+        assert np.allclose(var_th[0], steps * err_per_step**2, rtol=1e-6, atol=1e-20)
+        assert np.allclose(var_v[0], var_th[0])
+        assert np.allclose(np.abs(errs[1:]), err_per_step, rtol=1e-6, atol=1e-15)
+        assert not se.take()[0].any()                   # taken: zeroed
