@@ -230,32 +230,30 @@ def rate_attitude_psd(layout: StateLayout, cfg: ErrorModelConfig, C_nb, omega_ib
 class SamplingError:
     """Variance (B, 3) per body axis, accumulated over IMU steps, of what integrating
     sampled rates misses between samples: the trapezoidal rule's error over a step of dt,
-    dt^3 |x''| / 12, with x'' the second difference of the samples over dt^2, so
-    (dt |x_k - 2 x_k-1 + x_k-2| / 12)^2 per step for the angle (x = rate, rad) and the
-    velocity (x = specific force, m/s). Negligible at high IMU rates or smooth motion, it
-    dominates a 10 Hz IMU's manoeuvres."""
+    dt^3 |x''| / 12, with x'' the second difference of the samples over dt^2 -- for steps
+    of one length, |d_k - 2 d_k-1 + d_k-2| / 12 with d the increments -- for the angle
+    (x = rate, rad) and the velocity (x = specific force, m/s). Negligible at high IMU
+    rates or in smooth motion, it dominates a 10 Hz IMU's manoeuvres."""
 
     def __init__(self, batch: int):
-        self.var_theta = np.zeros((batch, 3))      # rad^2
-        self.var_v = np.zeros((batch, 3))          # (m/s)^2
-        self._prev = None                          # (rate, force) of the last two samples
+        self._sum = np.zeros((batch, 6))           # sum of squared second differences
+        self._d1 = self._d2 = None                 # the last two steps' increments (B, 6)
 
-    def push(self, dtheta_b_rad, dv_b_mps, dt_s: float) -> None:
-        """One IMU step's increments (B, 3)."""
-        w, f = dtheta_b_rad / dt_s, dv_b_mps / dt_s
-        prev = self._prev
-        if prev is not None and prev[1] is not None:
-            (w1, f1), (w2, f2) = prev
-            k = dt_s / 12.0
-            self.var_theta += (k * (w - 2.0 * w1 + w2)) ** 2
-            self.var_v += (k * (f - 2.0 * f1 + f2)) ** 2
-        self._prev = ((w, f), None if prev is None else prev[0])
+    def push(self, dtheta_b_rad, dv_b_mps) -> None:
+        """One IMU step's increments (B, 3) rad and m/s."""
+        d = np.concatenate((dtheta_b_rad, dv_b_mps), axis=-1)
+        if self._d2 is not None:
+            e = d - 2.0 * self._d1 + self._d2
+            self._sum += e * e
+        self._d1, self._d2 = d, self._d1
 
-    def take(self):
-        """(var_theta, var_v) accumulated since the last take, then zeroed."""
-        out = self.var_theta, self.var_v
-        self.var_theta, self.var_v = np.zeros_like(out[0]), np.zeros_like(out[1])
-        return out
+    def peek(self):
+        """(var_theta rad^2, var_v (m/s)^2), each (B, 3), accumulated since the last reset."""
+        v = self._sum / 144.0
+        return v[:, :3], v[:, 3:]
+
+    def reset(self) -> None:
+        self._sum[:] = 0.0
 
 
 def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):

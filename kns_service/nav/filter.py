@@ -261,7 +261,7 @@ class NavFilter:
             q[:, self.layout["psi"]] += rate_attitude_psd(self.layout, self.cfg.model, C_nb, w_b)
         if self._sampling is not None:
             C2 = C_nb * C_nb                     # diagonal of C diag(var) C^T, to the nav axes
-            var_th, var_v = self._sampling.var_theta, self._sampling.var_v
+            var_th, var_v = self._sampling.peek()
             q[:, self.layout["psi"]] += np.einsum("bij,bj->bi", C2, var_th) / T
             q[:, self.layout["dv"]] += np.einsum("bij,bj->bi", C2, var_v) / T
         return Phi, q
@@ -277,7 +277,7 @@ class NavFilter:
             self._static_phi[key] = static_transition(self.layout, self.cfg.model, T)
         self.x, self.P = predict_blocks(self.x, self.P, Phi, self._static_phi[key], q, T)
         if self._sampling is not None:
-            self._sampling.take()
+            self._sampling.reset()
         self._acc_t = 0.0
         self._acc_dth[:] = 0.0
         self._acc_dv[:] = 0.0
@@ -323,7 +323,7 @@ class NavFilter:
         """One IMU interval: compensation, mechanization, history, covariance when due."""
         dth, dv = self.compensate(dtheta_b_rad, dv_b_mps, dt_s)
         if self._sampling is not None:
-            self._sampling.push(dth, dv, dt_s)
+            self._sampling.push(dth, dv)
         s = self.ins.step(dth, dv, dt_s)
         self.t_s += dt_s
         _record(self._hist_i % len(self._hist_t), self.t_s, float(dt_s), s.lat_rad, s.lon_rad,

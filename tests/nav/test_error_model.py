@@ -321,13 +321,14 @@ def test_sampling_error_is_the_trapezoid_error_of_sampled_rates(dt):
         for k, tk in enumerate(t):
             dth, dv = integ.push(rate(tk), rate(tk), dt)
             if k:                                       # (the first is rectangular)
-                se.push(dth[None], dv[None], dt)
+                se.push(dth[None], dv[None])
                 exact = (a * (tk**3 - t[k - 1]**3) / 3.0 if err_per_step.any()
                          else 0.5 * dt + a * (tk**2 - t[k - 1]**2) / 2.0)
                 errs.append(dth - exact)
-        var_th, var_v = se.take()
+        var_th, var_v = se.peek()
         steps = len(t) - 3                 # the first two pushed have no second difference
         assert np.allclose(var_th[0], steps * err_per_step**2, rtol=1e-6, atol=1e-20)
         assert np.allclose(var_v[0], var_th[0])
         assert np.allclose(np.abs(errs[1:]), err_per_step, rtol=1e-6, atol=1e-15)
-        assert not se.take()[0].any()                   # taken: zeroed
+        se.reset()
+        assert not se.peek()[0].any()
