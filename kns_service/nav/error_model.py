@@ -230,22 +230,24 @@ def rate_attitude_psd(layout: StateLayout, cfg: ErrorModelConfig, C_nb, omega_ib
 class SamplingError:
     """Variance (B, 3) per body axis, accumulated over IMU steps, of what integrating
     sampled rates misses between samples: the trapezoidal rule's error over a step of dt,
-    dt^3 |x''| / 12, with x'' the second difference of the samples over dt^2 -- for steps
-    of one length, |d_k - 2 d_k-1 + d_k-2| / 12 with d the increments -- for the angle
-    (x = rate, rad) and the velocity (x = specific force, m/s). Negligible at high IMU
-    rates or in smooth motion, it dominates a 10 Hz IMU's manoeuvres."""
+    dt^3 |x''| / 12, with x'' the second difference of the samples over dt^2, so
+    (dt |x_k - 2 x_k-1 + x_k-2| / 12)^2 per step for the angle (x = rate, rad/s) and the
+    velocity (x = specific force, m/s^2). The rates are the increments over their step, so
+    a step of another length (a bridged gap, jitter) adds nothing where the rates hold.
+    Negligible at high IMU rates or in smooth motion, it dominates a 10 Hz IMU's
+    manoeuvres."""
 
     def __init__(self, batch: int):
-        self._sum = np.zeros((batch, 6))           # sum of squared second differences
-        self._d1 = self._d2 = None                 # the last two steps' increments (B, 6)
+        self._sum = np.zeros((batch, 6))           # sum of (dt * second difference)^2
+        self._x1 = self._x2 = None                 # the last two steps' rates (B, 6)
 
-    def push(self, dtheta_b_rad, dv_b_mps) -> None:
-        """One IMU step's increments (B, 3) rad and m/s."""
-        d = np.concatenate((dtheta_b_rad, dv_b_mps), axis=-1)
-        if self._d2 is not None:
-            e = d - 2.0 * self._d1 + self._d2
+    def push(self, dtheta_b_rad, dv_b_mps, dt_s: float) -> None:
+        """One IMU step's increments (B, 3) rad and m/s over ``dt_s``."""
+        x = np.concatenate((dtheta_b_rad, dv_b_mps), axis=-1) * (1.0 / dt_s)
+        if self._x2 is not None:
+            e = (x - 2.0 * self._x1 + self._x2) * dt_s
             self._sum += e * e
-        self._d1, self._d2 = d, self._d1
+        self._x1, self._x2 = x, self._x1
 
     def peek(self):
         """(var_theta rad^2, var_v (m/s)^2), each (B, 3), accumulated since the last reset."""

@@ -323,7 +323,7 @@ class NavFilter:
         """One IMU interval: compensation, mechanization, history, covariance when due."""
         dth, dv = self.compensate(dtheta_b_rad, dv_b_mps, dt_s)
         if self._sampling is not None:
-            self._sampling.push(dth, dv)
+            self._sampling.push(dth, dv, dt_s)
         s = self.ins.step(dth, dv, dt_s)
         self.t_s += dt_s
         _record(self._hist_i % len(self._hist_t), self.t_s, float(dt_s), s.lat_rad, s.lon_rad,

@@ -321,7 +321,7 @@ def test_sampling_error_is_the_trapezoid_error_of_sampled_rates(dt):
         for k, tk in enumerate(t):
             dth, dv = integ.push(rate(tk), rate(tk), dt)
             if k:                                       # (the first is rectangular)
-                se.push(dth[None], dv[None])
+                se.push(dth[None], dv[None], dt)
                 exact = (a * (tk**3 - t[k - 1]**3) / 3.0 if err_per_step.any()
                          else 0.5 * dt + a * (tk**2 - t[k - 1]**2) / 2.0)
                 errs.append(dth - exact)
