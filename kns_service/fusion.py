@@ -512,7 +512,7 @@ class FusionCore:
         if fcfg.heading.enabled and "psi" in self.filter.layout:
             self.heading = HeadingControl(fcfg.heading)
         if "wind" in self.filter.layout:
-            self.drag = DragControl(fcfg.drag, h)
+            self.drag = DragControl(fcfg.drag, h, monitor=self.spoof)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
         g = self.cfg.alignment.gsf
         self._tilt_monitor = TiltFilter(g, self.filter.ins.state.q_nb[0], w_b)

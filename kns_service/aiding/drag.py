@@ -27,6 +27,7 @@ import numpy as np
 
 from ..configschema import param
 from ..nav.attitude import quat_to_dcm, skew
+from .spoofing import level_velocity_innovation
 
 
 @dataclass(frozen=True)
@@ -100,8 +101,9 @@ class DragControl:
     the height above the alignment height while it is aided, kept while it is not (an
     unaided INS height drifts by metres in seconds)."""
 
-    def __init__(self, cfg: DragConfig, h0_m: float):
+    def __init__(self, cfg: DragConfig, h0_m: float, monitor=None):
         self.cfg = cfg
+        self.monitor = monitor        # a SpoofMonitor told every drag innovation
         self.h0_m = h0_m              # height at alignment: the ground
         self.airborne = False
         self.updates = 0              # tried; the filter counts the gate's rejections
@@ -130,4 +132,10 @@ class DragControl:
         dv_ne = filt.layout["dv"].start + np.arange(2)
         sigma_v = np.sqrt(filt.P[0, dv_ne, dv_ne].sum())
         frozen = ("drag_mu",) if sigma_v > self.cfg.learn_max_sigma_mps else ()
+        if self.monitor is not None:
+            lv = level_velocity_innovation(filt, z, H, R)
+            if lv is not None:
+                dv_l, S_l, ok = lv
+                self.monitor.velocity_aid("drag", filt.t_s, dv_l, S_l, ok, np.array(
+                    [height_aided]) & ~self.monitor.suspected)
         return bool(filt.apply_update("drag", z, H, R, frozen=frozen).accepted[0])

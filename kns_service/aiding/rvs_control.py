@@ -6,6 +6,7 @@ import numpy as np
 
 from .radar_altitude import radar_altitude_measurement
 from .rvs_velocity import doppler_measurement
+from .spoofing import level_velocity_innovation
 
 
 class RvsControl:
@@ -65,19 +66,8 @@ class RvsControl:
         return fused
 
     def _tell_monitor(self, filt, t_s, z, H, R, used, gnss_fused) -> None:
-        """The Doppler innovation (antenna x, y) turned into the level frame (north, east)
-        through the block of H on the horizontal velocity error, with its covariance."""
-        L = filt.layout
-        block = "dv" if "dv" in L else "dv_h"
-        if block not in L:
-            return
-        filt.propagate_covariance()
-        innov = z - np.einsum("bij,bj->bi", H, filt.x)
-        S = H @ filt.P @ np.swapaxes(H, -1, -2) + R
-        i = L[block].start
-        A = H[:, :, i:i + 2]                                  # d z / d dv_NE (B, 2, 2)
-        ok = np.abs(np.linalg.det(A)) > 1e-6
-        A_inv = np.linalg.inv(np.where(ok[:, None, None], A, np.eye(2)))
-        dv = np.einsum("bij,bj->bi", A_inv, innov)
-        S_l = A_inv @ S @ np.swapaxes(A_inv, -1, -2)
-        self.monitor.velocity_aid("doppler", t_s, dv, S_l, used & ok, gnss_fused)
+        """The Doppler innovation (antenna x, y) in the level frame, to the monitor."""
+        lv = level_velocity_innovation(filt, z, H, R)
+        if lv is not None:
+            dv, S_l, ok = lv
+            self.monitor.velocity_aid("doppler", t_s, dv, S_l, used & ok, gnss_fused)

@@ -42,7 +42,8 @@ from ..configschema import param
 EVIDENCE_NAMES = {"doppler": "Doppler velocity", "drag": "rotor-drag velocity"}
 # aids precise enough to testify against GNSS: the Doppler (about 0.3 m/s per sample); the
 # rotor-drag model (about 5 m/s per 0.2 s window in velocity terms, its wind state absorbing
-# any slow offset) is consistent with almost anything and only spares the INS a reset
+# any slow offset) is consistent with almost anything and only spares the INS a reset (its
+# innovations do feed a pull test of their own: velocity_aid("drag", ...))
 WITNESS_AIDS = ("Doppler velocity",)
 MEAN_G = 2.0                       # mean of chi-square(2): "no pull" level for the onset
 READMIT_G = float(chdtri(2, 0.01))   # 9.2: the refused fixes' velocity mean is no pull
@@ -100,6 +101,26 @@ def independent_aid(filt, t_s: float, names=tuple(EVIDENCE_NAMES)) -> list[str |
         for b in np.flatnonzero(ok):
             out[b] = out[b] or EVIDENCE_NAMES[name]
     return out
+
+
+def level_velocity_innovation(filt, z, H, R):
+    """A velocity aid's innovation (B, 2) turned into the level frame (north, east; m/s,
+    filter minus aid) through the block of H on the horizontal velocity error, with its
+    covariance (B, 2, 2), and where that block is invertible (B,); None without a velocity
+    block."""
+    L = filt.layout
+    block = "dv" if "dv" in L else "dv_h"
+    if block not in L:
+        return None
+    filt.propagate_covariance()
+    innov = z - np.einsum("bij,bj->bi", H, filt.x)
+    S = H @ filt.P @ np.swapaxes(H, -1, -2) + R
+    i = L[block].start
+    A = H[:, :, i:i + 2]                                  # d z / d dv_NE (B, 2, 2)
+    ok = np.abs(np.linalg.det(A)) > 1e-6
+    A_inv = np.linalg.inv(np.where(ok[:, None, None], A, np.eye(2)))
+    return (np.einsum("bij,bj->bi", A_inv, innov), A_inv @ S @ np.swapaxes(A_inv, -1, -2),
+            ok)
 
 
 class _Pull:
