@@ -26,8 +26,8 @@ from . import earth
 from .consistency import NisMonitor
 from .attitude import (as_batch, quat_mul, quat_mul_rows, quat_normalize,
                        quat_normalize_rows, quat_to_dcm, rotvec_to_quat_rows)
-from .error_model import (ErrorModelConfig, SamplingError, continuous_F, misalignment_matrix, noise_psd,
-                          rate_attitude_psd, static_transition)
+from .error_model import (ErrorModelConfig, SamplingError, continuous_F, misalignment_matrix,
+                          noise_psd, rate_attitude_psd, static_transition)
 from .kalman import chi2_gate, guard_covariance, predict_blocks, transition, update
 from .state_layout import StateLayout
 from .strapdown import NavState, Strapdown
