@@ -205,6 +205,7 @@ class FusionCore:
         self.gnss: GnssControl | None = None
         self.t_s: float | None = None
         self.reset_counter = 0
+        self._imu_rate_samples = True      # the IMU gives rates, not increments (SamplingError)
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
                          "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
@@ -351,6 +352,7 @@ class FusionCore:
             self.counters["imu_invalid"] += 1
             return
         prev_t_s = self.t_s
+        self._imu_rate_samples = s.dtheta_b_rad is None      # rates (MAVLink), not increments
         inc = self._increments(s)
         self.t_s = t_s
         if inc is None:
@@ -487,7 +489,7 @@ class FusionCore:
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
                         np.asarray(q_nb, float).reshape(1, 4))
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s,
-                                sampled_rates=True)
+                                sampled_rates=self._imu_rate_samples)
         if self.prior:
             self.warm_started = calibration.apply(self.filter, self.prior)
             how += f", warm start ({' '.join(self.warm_started) or 'nothing applicable'})"

@@ -228,17 +228,19 @@ def rate_attitude_psd(layout: StateLayout, cfg: ErrorModelConfig, C_nb, omega_ib
 
 
 class SamplingError:
-    """Variance (B, 3) per body axis, accumulated over IMU steps, of what integrating
-    sampled rates misses between samples: the trapezoidal rule's error over a step of dt,
-    dt^3 |x''| / 12, with x'' the second difference of the samples over dt^2, so
-    (dt |x_k - 2 x_k-1 + x_k-2| / 12)^2 per step for the angle (x = rate, rad/s) and the
-    velocity (x = specific force, m/s^2). The rates are the increments over their step, so
-    a step of another length (a bridged gap, jitter) adds nothing where the rates hold.
-    Negligible at high IMU rates or in smooth motion, it dominates a 10 Hz IMU's
-    manoeuvres."""
+    """Variance (B, 3) per body axis, over the IMU steps since the last reset, of what
+    integrating sampled rates misses between samples: the trapezoidal rule's error over a
+    step of dt, e = dt^3 x'' / 12, with x'' the second difference of the samples over dt^2,
+    so e = dt (x_k - 2 x_k-1 + x_k-2) / 12 for the angle (x = rate, rad/s) and the velocity
+    (x = specific force, m/s^2). The errors of a sustained manoeuvre keep their sign and add
+    up, those of noise do not: the variance is the larger of (sum e)^2 and sum e^2. The
+    rates are the increments over their step, so a step of another length (a bridged gap,
+    jitter) adds nothing where the rates hold. Small at high IMU rates in smooth motion, it
+    dominates a 10 Hz IMU's manoeuvres."""
 
     def __init__(self, batch: int):
-        self._sum = np.zeros((batch, 6))           # sum of (dt * second difference)^2
+        self._sum = np.zeros((batch, 6))           # sum of 12 e
+        self._sum_sq = np.zeros((batch, 6))        # sum of (12 e)^2
         self._x1 = self._x2 = None                 # the last two steps' rates (B, 6)
 
     def push(self, dtheta_b_rad, dv_b_mps, dt_s: float) -> None:
@@ -246,16 +248,18 @@ class SamplingError:
         x = np.concatenate((dtheta_b_rad, dv_b_mps), axis=-1) * (1.0 / dt_s)
         if self._x2 is not None:
             e = (x - 2.0 * self._x1 + self._x2) * dt_s
-            self._sum += e * e
+            self._sum += e
+            self._sum_sq += e * e
         self._x1, self._x2 = x, self._x1
 
     def peek(self):
-        """(var_theta rad^2, var_v (m/s)^2), each (B, 3), accumulated since the last reset."""
-        v = self._sum / 144.0
+        """(var_theta rad^2, var_v (m/s)^2), each (B, 3), since the last reset."""
+        v = np.maximum(self._sum * self._sum, self._sum_sq) / 144.0
         return v[:, :3], v[:, 3:]
 
     def reset(self) -> None:
         self._sum[:] = 0.0
+        self._sum_sq[:] = 0.0
 
 
 def noise_psd(layout: StateLayout, cfg: ErrorModelConfig):

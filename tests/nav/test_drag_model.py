@@ -112,11 +112,12 @@ def test_drag_calibration_carries_over_a_restart_but_not_the_wind(paper_gnss_tra
     assert np.isclose(np.sqrt(g.P[0, i, i]), stored["drag_mu"]["sigma"][0])
 
 
-@pytest.mark.parametrize("sigma_v_mps,learns", [(0.1, True), (3.0, False)])
+@pytest.mark.parametrize("sigma_v_mps,learns", [(0.1, True), (1.13, False), (3.0, False)])
 def test_drag_coefficients_learnt_only_while_the_velocity_is_known(
         paper_gnss_trajectory, sigma_v_mps, learns):
-    """mu is corrected while the horizontal velocity is known to learn_max_sigma_mps; beyond
-    (a long outage), the update considers it without moving it or its variance."""
+    """mu is corrected while the horizontal velocity is known to learn_max_sigma_mps (the
+    root sum of north and east: 0.8 m/s per axis is 1.13); beyond (a long outage), the
+    update considers it without moving it or its variance."""
     f = _filter(paper_gnss_trajectory)
     dv = f.layout["dv"].start + np.arange(2)
     f.P[0, dv, :] = f.P[0, :, dv] = 0.0

@@ -327,8 +327,46 @@ def test_sampling_error_is_the_trapezoid_error_of_sampled_rates(dt):
                 errs.append(dth - exact)
         var_th, var_v = se.peek()
         steps = len(t) - 3                 # the first two pushed have no second difference
-        assert np.allclose(var_th[0], steps * err_per_step**2, rtol=1e-6, atol=1e-20)
+        # a constant x'': the errors keep their sign and add up
+        assert np.allclose(var_th[0], (steps * err_per_step)**2, rtol=1e-6, atol=1e-20)
         assert np.allclose(var_v[0], var_th[0])
         assert np.allclose(np.abs(errs[1:]), err_per_step, rtol=1e-6, atol=1e-15)
         se.reset()
         assert not se.peek()[0].any()
+
+
+def test_sampling_error_enters_the_covariance_once_on_the_nav_axes(paper_gnss_trajectory):
+    """A filter of rate samples adds SamplingError's variance, turned to the nav axes, to the
+    attitude and velocity covariance: in the uncommitted ins_covariance_now and at the
+    propagation, after which it starts again; a filter of increments has none."""
+    tr = paper_gnss_trajectory
+    t, dth, dv = tr.imu_increments(100.0, t_end_s=531.0)
+    k0 = 53000
+    st = tr.state_at(t[k0:k0 + 1])
+    f = {on: NavFilter(FilterConfig(cov_rate_hz=10.0),
+                       NavState.broadcast(NavState(st.lat_rad[0], st.lon_rad[0], st.h_m[0],
+                                                   st.v_n_mps[0], st.q_nb[0]), 1),
+                       0.01, t0_s=t[k0], sampled_rates=on) for on in (False, True)}
+    assert f[False]._sampling is None
+    # a rate and force whose curvature flips each step: what 100 Hz samples cannot resolve
+    sign = (-1.0) ** np.arange(10)
+    kick_th, kick_v = np.array([2e-4, -1e-4, 3e-4]), np.array([2e-3, 1e-3, -1e-3])
+    L = f[True].layout
+    psi, vel = np.arange(L["psi"].start, L["psi"].stop), np.arange(L["dv"].start, L["dv"].stop)
+
+    def steps(ks):
+        for k in ks:
+            for g in f.values():
+                g.propagate(dth[k0 + k] + sign[k] * kick_th, dv[k0 + k] + sign[k] * kick_v, 0.01)
+
+    steps(range(9))                                      # the propagation is due at the 10th
+    var_th, var_v = f[True]._sampling.peek()
+    assert (var_th > 0).all() and (var_v > 0).all()
+    C2 = quat_to_dcm(f[True].ins.state.q_nb)[0] ** 2
+    now = {on: np.diagonal(g.ins_covariance_now()[0]) for on, g in f.items()}
+    assert np.allclose(now[True][psi] - now[False][psi], C2 @ var_th[0], rtol=1e-6)
+    assert np.allclose(now[True][vel] - now[False][vel], C2 @ var_v[0], rtol=1e-6)
+    steps([9])                                           # committed, then started again
+    d_psi = np.diagonal(f[True].P[0])[psi] - np.diagonal(f[False].P[0])[psi]
+    assert (d_psi > 0.9 * C2 @ var_th[0]).all()
+    assert not f[True]._sampling.peek()[0].any()

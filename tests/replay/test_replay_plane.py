@@ -42,7 +42,7 @@ def test_plane_scale_states_tilt_and_outages():
                  if np.isfinite(o.kns_drift_h_m)]
     kns, dr, sigma = np.array(ends).T
     assert len(ends) >= 18
-    # 15 of 19 windows won, error/sigma rms 0.76 (12 of 19 and 1.22 without the scales and
+    # 15 of 19 windows won, error/sigma rms 0.75 (12 of 19 and 1.22 without the scales and
     # the sampling error)
     assert np.mean(kns < dr) >= 0.65, (kns, dr)
     assert 0.3 <= np.sqrt(np.mean((kns / sigma) ** 2)) <= 1.5, kns / sigma

@@ -44,7 +44,7 @@ def _fly(threat):
 def test_rotor_drag_velocity_is_pull_evidence_without_false_alarms():
     nominal = _fly(None)
     assert not nominal.spoof.detections[0]
-    assert nominal.spoof.g_max[0] < 0.5 * nominal.spoof.cfg.threshold, nominal.spoof.g_max
+    assert 0.5 < nominal.spoof.g_max[0] < 0.5 * nominal.spoof.cfg.threshold, nominal.spoof.g_max
     core = _fly(GnssThreat(kind="drag_off", start_s=ONSET_S, rate_mps=2.0, azimuth_deg=90.0))
     assert ONSET_S < core.spoof.detected_s[0] <= END_S, core.spoof.detected_s
     assert "rotor-drag velocity disagrees with GNSS" in core.spoof.evidence[0]
