@@ -174,7 +174,7 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     # a fixed-wing turns for minutes at a time: a gyro scale error times the turn rate
     # is then a steady rate error, which without the scale states the bias states take
     # (and carry wrongly into the next turn); in a hover the scales are not observable
-    if vehicle == "fixed_wing" and fcfg.mode == "full" and not fcfg.scale_factors:
+    if vehicle == "fixed_wing" and fcfg.mode == "full":
         fcfg = replace(fcfg, scale_factors=True)
     note["scale_factors"] = fcfg.scale_factors
     return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note

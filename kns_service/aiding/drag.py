@@ -126,16 +126,25 @@ class DragControl:
         _, dv_c = filt.compensate(np.zeros((1, 3)), dv[None], T)
         z, H, R = drag_measurement(filt, filt.layout, t_mid, dv_c / T, self.cfg)
         self.updates += 1
-        # the model measures mu times the air velocity: with the velocity poorly known (a
-        # long GNSS outage) a velocity error is explained away by shrinking mu, and the
-        # drag then no longer holds the velocity (seen: mu_y 0.21 -> 0.01 /s, sigma 0.01)
-        dv_ne = filt.layout["dv"].start + np.arange(2)
-        sigma_v = np.sqrt(filt.P[0, dv_ne, dv_ne].sum())
-        frozen = ("drag_mu",) if sigma_v > self.cfg.learn_max_sigma_mps else ()
+        frozen = self._frozen(filt)
         if self.monitor is not None:
-            lv = level_velocity_innovation(filt, z, H, R)
-            if lv is not None:
-                dv_l, S_l, ok = lv
-                self.monitor.velocity_aid("drag", filt.t_s, dv_l, S_l, ok, np.array(
-                    [height_aided]) & ~self.monitor.suspected)
+            self._tell_monitor(filt, z, H, R, height_aided)
         return bool(filt.apply_update("drag", z, H, R, frozen=frozen).accepted[0])
+
+    def _frozen(self, filt) -> tuple[str, ...]:
+        """The blocks the update considers but does not correct: mu while the horizontal
+        velocity's sigma (root sum of north and east, m/s) is above learn_max_sigma_mps.
+        The model measures mu times the air velocity: with the velocity poorly known (a
+        long GNSS outage) a velocity error is explained away by shrinking mu, and the drag
+        then no longer holds the velocity (seen: mu_y 0.21 -> 0.01 /s, sigma 0.01)."""
+        dv_ne = filt.layout["dv"].start + np.arange(2)
+        sigma_v_mps = np.sqrt(filt.P[0, dv_ne, dv_ne].sum())
+        return ("drag_mu",) if sigma_v_mps > self.cfg.learn_max_sigma_mps else ()
+
+    def _tell_monitor(self, filt, z, H, R, gnss_fused: bool) -> None:
+        """The drag innovation in the level frame, to the spoofing monitor's pull test."""
+        lv = level_velocity_innovation(filt, z, H, R)
+        if lv is not None:
+            dv_l, S_l, ok = lv
+            self.monitor.velocity_aid("drag", filt.t_s, dv_l, S_l, ok,
+                                      np.array([gnss_fused]) & ~self.monitor.suspected)
