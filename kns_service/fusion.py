@@ -15,6 +15,7 @@ from drivers.samples import AttitudeReference, BaroPressure, DopplerVelocity, Gn
 from .aiding.baro import BaroControl
 from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
+from .aiding.ground import GroundHeight
 from .aiding.gnss_control import GnssControl
 from .aiding.heading import HeadingControl
 from .aiding.zupt import ZuptControl
@@ -219,6 +220,7 @@ class FusionCore:
         self.heading: HeadingControl | None = None
         self.baro: BaroControl | None = None
         self.zupt: ZuptControl | None = None
+        self.ground: GroundHeight | None = None      # under the first alignment
         self._rates: dict[str, RateIntegrator] = {}
         self._align = _AlignWindow()
         self._position0 = None
@@ -380,6 +382,10 @@ class FusionCore:
             return
         self.filter.propagate(dth[None], dv[None], dt)
         self.filter.t_s = t_s
+        st = self.filter.ins.state
+        self.ground.push(float(st.h_m[0]), at_rest=(
+            (self.modes.mode == "gnss" or self.baro is not None) and self._imu_still(dth / dt, dv / dt)
+            and float(np.linalg.norm(st.v_n_mps[0])) <= self.cfg.alignment.max_still_speed_mps))
         # the drag model maps body to NED velocity: not before the heading is known
         if (self.drag is not None and not self.gnss.heading_pending[0]
                 and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
@@ -397,8 +403,7 @@ class FusionCore:
         # moving: the IMU says so, or a fresh fix does (steady cruise looks still to an IMU)
         gnss_moving = (fix is not None and t_s - fix[0] <= a.reference_max_age_s
                        and np.hypot(*fix[1].v_ned_mps[:2]) > a.max_still_speed_mps)
-        moving = (gnss_moving or math.sqrt(w.dot(w)) > math.radians(a.max_rate_dps)  # |w|, |f|
-                  or abs(math.sqrt(f.dot(f)) - G0_MPS2) > a.max_accel_dev_mps2)
+        moving = gnss_moving or not self._imu_still(w, f)
         if moving:
             if self._align.t_sum > 0:
                 self._align = _AlignWindow(restarts=self._align.restarts + 1)
@@ -411,6 +416,13 @@ class FusionCore:
         w.t_sum += dt
         if w.t_sum >= a.static_s and self._position0 is not None:
             self._start_levelled(w.f_sum / w.t_sum, w.w_sum / w.t_sum, t_s)
+
+    def _imu_still(self, w_b, f_b) -> bool:
+        """Whether one sample's rate ``w_b`` (rad/s) and specific force ``f_b`` (m/s^2)
+        are those of a vehicle at rest (|w| and | |f| - g | within the alignment's limits)."""
+        a = self.cfg.alignment
+        return (math.sqrt(w_b.dot(w_b)) <= math.radians(a.max_rate_dps)
+                and abs(math.sqrt(f_b.dot(f_b)) - G0_MPS2) <= a.max_accel_dev_mps2)
 
     def _fresh(self, item, t_s: float):
         """The sample of a (fusion s, sample) pair at most ``reference_max_age_s`` old."""
@@ -488,6 +500,8 @@ class FusionCore:
         lat, lon, h = self._position0
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
                         np.asarray(q_nb, float).reshape(1, 4))
+        if self.ground is None:             # the first alignment; a re-alignment keeps it
+            self.ground = GroundHeight(h)
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s,
                                 sampled_rates=self._imu_rate_samples)
         if self.prior:
@@ -510,11 +524,11 @@ class FusionCore:
         if "baro_bias" in self.filter.layout and "dr" in self.filter.layout:
             self.baro = BaroControl(fcfg.baro)
         if fcfg.zupt.enabled and "dv" in self.filter.layout:
-            self.zupt = ZuptControl(fcfg.zupt, h)
+            self.zupt = ZuptControl(fcfg.zupt, self.ground)
         if fcfg.heading.enabled and "psi" in self.filter.layout:
             self.heading = HeadingControl(fcfg.heading)
         if "wind" in self.filter.layout:
-            self.drag = DragControl(fcfg.drag, h, monitor=self.spoof)
+            self.drag = DragControl(fcfg.drag, self.ground, monitor=self.spoof)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
         g = self.cfg.alignment.gsf
         self._tilt_monitor = TiltFilter(g, self.filter.ins.state.q_nb[0], w_b)

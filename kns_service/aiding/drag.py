@@ -57,8 +57,9 @@ class DragConfig:
                                            "velocity is known to this (1 sigma, root sum "
                                            "of north and east); beyond, considered only")
     min_height_m: float = param(1.0, min=0.0, unit="m",
-                                doc="airborne (fused) while this far above the alignment "
-                                    "height; judged only while the height is GNSS-aided")
+                                doc="airborne (fused) while this far above the ground "
+                                    "(the height where it was first aligned at rest); "
+                                    "judged only while the height is GNSS-aided")
 
 
 def drag_measurement(nav, layout, t_s: float, f_b_mps2, cfg: DragConfig):
@@ -98,13 +99,13 @@ def drag_measurement(nav, layout, t_s: float, f_b_mps2, cfg: DragConfig):
 
 class DragControl:
     """Windows of the raw IMU increments and when to fuse them: airborne only, judged by
-    the height above the alignment height while it is aided, kept while it is not (an
-    unaided INS height drifts by metres in seconds)."""
+    the height above the ground (aiding.ground) while it is aided, kept while it is not
+    (an unaided INS height drifts by metres in seconds)."""
 
-    def __init__(self, cfg: DragConfig, h0_m: float, monitor=None):
+    def __init__(self, cfg: DragConfig, ground, monitor=None):
         self.cfg = cfg
         self.monitor = monitor        # a SpoofMonitor told every drag innovation
-        self.h0_m = h0_m              # height at alignment: the ground
+        self.ground = ground          # a GroundHeight
         self.airborne = False
         self.updates = 0              # tried; the filter counts the gate's rejections
         self._dv = np.zeros(3)
@@ -114,7 +115,7 @@ class DragControl:
         """One IMU interval ending at ``filt.t_s`` (raw increments); an update each full
         window while airborne. Whether an update was fused."""
         if height_aided:
-            self.airborne = filt.ins.state.h_m[0] - self.h0_m >= self.cfg.min_height_m
+            self.airborne = filt.ins.state.h_m[0] - self.ground.h_m >= self.cfg.min_height_m
         self._dv += dv_b_mps
         self._t += dt_s
         if self._t < self.cfg.window_s - 1e-9:

@@ -4,7 +4,7 @@ free-inertial solution drifted by hundreds of metres a minute in a GNSS outage).
 Stationary is judged from the raw IMU over a window (``window_s``): the largest body rate
 below ``max_rate_dps`` and every specific-force magnitude within ``max_accel_dev_mps2`` of
 the window's mean -- and on the ground: the INS height within ``max_height_m`` of the
-alignment height (an IMU alone cannot tell standing from steady cruise or a still hover,
+ground's (aiding.ground) (an IMU alone cannot tell standing from steady cruise or a still hover,
 where |f| = g and the rates vanish too). The height is judged while it is aided (GNSS or
 the barometer) and the decision kept while it is not.
 
@@ -42,7 +42,7 @@ class ZuptConfig:
     max_accel_dev_mps2: float = param(0.15, min=0.001, max=5.0, unit="m/s^2",
                                       doc="stationary: largest | |f| - mean |f| | in the window")
     max_height_m: float = param(1.0, min=0.0, max=100.0, unit="m",
-                                doc="on the ground: within this of the alignment height")
+                                doc="on the ground: within this of the ground height")
     velocity_sigma_mps: float = param(0.01, min=0.0001, max=10.0, unit="m/s",
                                       doc="1 sigma of the zero velocity (a vehicle on its "
                                           "legs rocks a little)")
@@ -81,9 +81,9 @@ class ZuptControl:
     """Windows of the raw IMU increments; an update pair each stationary window on the
     ground."""
 
-    def __init__(self, cfg: ZuptConfig, h0_m: float):
+    def __init__(self, cfg: ZuptConfig, ground):
         self.cfg = cfg
-        self.h0_m = h0_m
+        self.ground = ground          # a GroundHeight
         self.on_ground = True         # aligned on the ground (or judged so while unaided)
         self.updates = 0
         self.stationary_windows = 0
@@ -99,7 +99,7 @@ class ZuptControl:
     def push(self, filt, dtheta_b_rad, dv_b_mps, dt_s: float, height_aided: bool) -> bool:
         """One IMU interval ending at ``filt.t_s`` (raw increments); whether an update ran."""
         if height_aided:
-            self.on_ground = abs(float(filt.ins.state.h_m[0]) - self.h0_m) <= self.cfg.max_height_m
+            self.on_ground = abs(float(filt.ins.state.h_m[0]) - self.ground.h_m) <= self.cfg.max_height_m
         self._dth += dtheta_b_rad
         self._dv += dv_b_mps
         self._t += dt_s

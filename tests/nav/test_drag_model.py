@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from kns_service.aiding.drag import DragConfig, DragControl, drag_measurement
+from kns_service.aiding.ground import GroundHeight
 from kns_service.nav import calibration
 from kns_service.nav.attitude import quat_to_dcm
 from kns_service.nav.filter import FilterConfig, NavFilter
@@ -83,16 +84,16 @@ def test_drag_control_fuses_airborne_only_and_keeps_the_decision_unaided(
     h = float(f.ins.state.h_m[0])
     cfg = DragConfig(enabled=True, sigma_mps2=1.0)
     steps = int(round(WINDOW_S / 0.01))
-    on_ground = DragControl(cfg, h0_m=h - 0.5)           # 0.5 m above the ground: landed
+    on_ground = DragControl(cfg, GroundHeight(h - 0.5))           # 0.5 m above the ground: landed
     for _ in range(steps):
         on_ground.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=True)
     assert not on_ground.airborne and on_ground.updates == 0
-    flying = DragControl(cfg, h0_m=h - 50.0)
+    flying = DragControl(cfg, GroundHeight(h - 50.0))
     for _ in range(steps):
         flying.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=True)
     assert flying.airborne and flying.updates == 1
     # an unaided INS height says nothing: the last decision holds
-    flying.h0_m = h + 10.0
+    flying.ground.h_m = h + 10.0
     for _ in range(steps):
         flying.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=False)
     assert flying.airborne and flying.updates == 2
@@ -125,7 +126,7 @@ def test_drag_coefficients_learnt_only_while_the_velocity_is_known(
     mu = f.layout["drag_mu"]
     mu0, var0 = f.est.extra["drag_mu"].copy(), np.diag(f.P[0])[mu].copy()
     ctl = DragControl(DragConfig(enabled=True, sigma_mps2=0.2, learn_max_sigma_mps=1.0),
-                      h0_m=float(f.ins.state.h_m[0]) - 50.0)
+                      GroundHeight(float(f.ins.state.h_m[0]) - 50.0))
     steps = int(round(WINDOW_S / 0.01))
     for _ in range(steps):
         ctl.push(f, RAW_DV_B[0] / steps, 0.01, height_aided=True)

@@ -5,6 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from kns_service.aiding.ground import GroundHeight
 from kns_service.aiding.zupt import (ZuptConfig, ZuptControl, zero_rate_measurement,
                                      zero_velocity_measurement)
 from kns_service.nav.attitude import euler_to_quat
@@ -70,7 +71,7 @@ def test_zupt_control_fuses_standing_still_on_the_ground_only():
     cfg = ZuptConfig(enabled=True, window_s=0.5)
     # GIVEN a filter at rest whose velocity is 0.4 m/s north in error
     f, w_b, f_b = _still_filter(v_n=(0.4, 0.0, 0.0))
-    ctl = ZuptControl(cfg, H0)
+    ctl = ZuptControl(cfg, GroundHeight(H0))
     fused = [ctl.push(f, w_b * DT, f_b * DT, DT, height_aided=True) for _ in range(100)]
     # THEN an update each 0.5 s window, and the velocity error is gone
     assert sum(fused) == 2 and ctl.updates == 2
@@ -78,10 +79,10 @@ def test_zupt_control_fuses_standing_still_on_the_ground_only():
     # WHEN the same still IMU but 30 m above the alignment height (a hover, steady cruise)
     f2, w_b, f_b = _still_filter(v_n=(0.4, 0.0, 0.0))
     f2.ins.state.h_m[:] = H0 + 30.0
-    ctl2 = ZuptControl(cfg, H0)
+    ctl2 = ZuptControl(cfg, GroundHeight(H0))
     assert not any(ctl2.push(f2, w_b * DT, f_b * DT, DT, height_aided=True) for _ in range(100))
     # AND a vibrating IMU on the ground (motors running) is not stationary
-    ctl3 = ZuptControl(cfg, H0)
+    ctl3 = ZuptControl(cfg, GroundHeight(H0))
     rng = np.random.default_rng(1)
     shaken = [ctl3.push(f, w_b * DT, (f_b + rng.normal(0, 0.5, 3)) * DT, DT, height_aided=True)
               for _ in range(100)]

@@ -25,7 +25,7 @@ from drivers.logs import read_log
 from drivers.logs.tlog import tlog_records
 from drivers.counters import Counters
 from drivers.samples import GnssFix, ImuSample
-from kns_service.logreplay import ReplayOptions, load_fusion_config, replay_log
+from kns_service.logreplay import Outage, ReplayOptions, load_fusion_config, replay_log
 from kns_service.replay import ReplayResult, tlog_chunks
 
 LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
@@ -158,3 +158,30 @@ def test_real_tlog_counts_corruption_and_replays():
     assert s["fusion_counters"]["imu_gap"] > 0           # telemetry gaps and the reboot
     assert s["vs_gps"]["epochs_settled"] > 500
     assert s["vs_gps"]["horizontal_m"]["max"] < 5.0       # measured 1.3 m
+
+
+def test_real_tlog_outages_held_by_the_drag():
+    """30 s outages every 30 s (two runs of outages 60 s apart from 20 s after the first
+    GNSS fusion, as benchmarks/real_logs_table.py). The first 3D fix (4 satellites, at
+    64 s, on the ground) is 9 m above the heights of the next minutes. Taken as the
+    ground, it made the flight look "on the ground" to the drag model (353 drag updates
+    over the log): 17 of 32 windows won, median 333 m. The ground now follows the INS
+    height at rest (aiding.ground)."""
+    log = read_log(REAL_TLOG)
+    cfg = load_fusion_config("consumer-mems")
+    base = replay_log(log, cfg, ReplayOptions()).summary
+    assert base["fusion_counters"]["drag"] > 1000
+    first_s = next(t["t_s"] for t in base["mode_transitions"] if t["to"] == "gnss")
+    ends = []
+    for phase in (0.0, 30.0):
+        starts = np.arange(first_s + 20.0 + phase, base["duration_s"] - 30.0, 60.0)
+        r = replay_log(log, cfg, ReplayOptions(outages=tuple(Outage(float(t), 30.0)
+                                                             for t in starts)))
+        ends += [(o.kns_drift_h_m, o.dr_drift_h_m, o.kns_sigma_h_m) for o in r.outages
+                 if np.isfinite(o.kns_drift_h_m)]
+    kns, dr, sigma = np.array(ends).T
+    assert len(ends) >= 30
+    # measured: 29 of 32 won, median 28 m against 450 m, error/sigma rms 0.53
+    assert np.mean(kns < dr) >= 0.85, (kns, dr)
+    assert np.median(kns) < 60.0
+    assert 0.3 <= np.sqrt(np.mean((kns / sigma) ** 2)) <= 1.5, kns / sigma
