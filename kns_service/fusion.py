@@ -18,6 +18,7 @@ from .aiding.gnss import GnssEpoch
 from .aiding.ground import GroundHeight
 from .aiding.gnss_control import GnssControl
 from .aiding.heading import HeadingControl
+from .aiding.sideslip import SideslipControl
 from .aiding.zupt import ZuptControl
 from .aiding.rvs_control import RvsControl
 from .aiding.spoofing import SpoofMonitor, independent_aid
@@ -209,7 +210,7 @@ class FusionCore:
         self._imu_rate_samples = True      # the IMU gives rates, not increments (SamplingError)
         self.counters = {"imu": 0, "imu_gap": 0, "imu_gap_bridged": 0, "imu_interval_fixed": 0, "imu_invalid": 0, "gnss": 0,
                          "gnss_invalid": 0, "gnss_before_align": 0, "rvs": 0,
-                         "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0,
+                         "rvs_invalid": 0, "rvs_before_align": 0, "drag": 0, "sideslip": 0,
                          "heading": 0, "heading_fused": 0, "baro": 0, "baro_fused": 0,
                          "zupt": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0,
@@ -217,6 +218,7 @@ class FusionCore:
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
+        self.sideslip: SideslipControl | None = None
         self.heading: HeadingControl | None = None
         self.baro: BaroControl | None = None
         self.zupt: ZuptControl | None = None
@@ -391,6 +393,10 @@ class FusionCore:
                 and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
             self.counters["drag"] += 1
             self._note_consistency()
+        if (self.sideslip is not None and not self.gnss.heading_pending[0]
+                and self.sideslip.push(self.filter, dt)):
+            self.counters["sideslip"] += 1
+            self._note_consistency()
         if self.zupt is not None and self.zupt.push(
                 self.filter, dth, dv, dt,
                 height_aided=self.modes.mode == "gnss" or self.baro is not None):
@@ -527,9 +533,12 @@ class FusionCore:
             self.zupt = ZuptControl(fcfg.zupt, self.ground)
         if fcfg.heading.enabled and "psi" in self.filter.layout:
             self.heading = HeadingControl(fcfg.heading)
-        if "wind" in self.filter.layout:
+        if fcfg.drag.enabled and "drag_mu" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, self.ground, monitor=self.spoof)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
+        elif fcfg.sideslip.enabled and "wind" in self.filter.layout:
+            self.sideslip = SideslipControl(fcfg.sideslip)
+            self.modes.inertial_aid = "zero-sideslip aided in flight"
         g = self.cfg.alignment.gsf
         self._tilt_monitor = TiltFilter(g, self.filter.ins.state.q_nb[0], w_b)
         if pending:
@@ -593,7 +602,7 @@ class FusionCore:
         every IMU sample (no gap) and disagrees with the filter: its levelling is kept."""
         self.counters["realignments"] += 1
         self.reset_counter += 1
-        self.filter = self.gnss = self.rvs = self.drag = None
+        self.filter = self.gnss = self.rvs = self.drag = self.sideslip = None
         self._align = _AlignWindow()
         self._position0 = None           # where it is now: the next fix's (not the first)
         g = self.cfg.alignment.gsf

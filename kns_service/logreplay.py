@@ -175,8 +175,9 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     # is then a steady rate error, which without the scale states the bias states take
     # (and carry wrongly into the next turn); in a hover the scales are not observable
     if vehicle == "fixed_wing" and fcfg.mode == "full":
-        fcfg = replace(fcfg, scale_factors=True)
+        fcfg = replace(fcfg, scale_factors=True, sideslip=replace(fcfg.sideslip, enabled=True))
     note["scale_factors"] = fcfg.scale_factors
+    note["sideslip"] = fcfg.sideslip.enabled
     return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note
 
 

@@ -58,7 +58,7 @@ class DragConfig:
                                            "of north and east); beyond, considered only")
     min_height_m: float = param(1.0, min=0.0, unit="m",
                                 doc="airborne (fused) while this far above the ground "
-                                    "(the height where it was first aligned at rest); "
+                                    "(aiding.ground: the INS height where it stood); "
                                     "judged only while the height is GNSS-aided")
 
 

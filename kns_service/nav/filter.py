@@ -16,6 +16,7 @@ from numba import njit
 
 from ..aiding.baro import BaroConfig
 from ..aiding.drag import DragConfig
+from ..aiding.sideslip import SideslipConfig
 from ..aiding.heading import HeadingConfig
 from ..aiding.zupt import ZuptConfig
 from ..aiding.radar_altitude import RadarAltitudeConfig
@@ -93,6 +94,7 @@ class FilterConfig:
     doppler: DopplerConfig = param(default_factory=DopplerConfig)
     radar_altitude: RadarAltitudeConfig = param(default_factory=RadarAltitudeConfig)
     drag: DragConfig = param(default_factory=DragConfig)
+    sideslip: SideslipConfig = param(default_factory=SideslipConfig)
     heading: HeadingConfig = param(default_factory=HeadingConfig)
     baro: BaroConfig = param(default_factory=BaroConfig)
     zupt: ZuptConfig = param(default_factory=ZuptConfig)
@@ -106,10 +108,16 @@ class FilterConfig:
         extra = (("sg", "sa") if self.scale_factors else ()) + (
             ("mg",) if self.gyro_misalignment else ())
         rvs = FULL_RVS_BLOCKS if self.rvs_states else ()
-        drag = DRAG_BLOCKS if self.drag.enabled else ()
+        drag = DRAG_BLOCKS if self.drag.enabled else ("wind",) if self.sideslip.enabled else ()
         baro = ("baro_bias",) if self.baro.enabled else ()
         heading = ("heading_bias",) if self.heading.enabled else ()
         return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag + baro + heading
+
+    @property
+    def wind(self):
+        """The model that owns the wind states' prior (wind_sigma_mps, wind_psd_m2ps3):
+        the rotor drag's when fused, else the sideslip's."""
+        return self.drag if self.drag.enabled else self.sideslip
 
     @classmethod
     def paper(cls) -> "FilterConfig":
@@ -162,7 +170,7 @@ class NavFilter:
         self.P = np.broadcast_to(self._initial_P(), (B, self.layout.n, self.layout.n)).copy()
         self.q_psd = noise_psd(self.layout, cfg.model)
         if "wind" in self.layout:
-            self.q_psd[self.layout["wind"]] = cfg.drag.wind_psd_m2ps3
+            self.q_psd[self.layout["wind"]] = cfg.wind.wind_psd_m2ps3
         if "baro_bias" in self.layout:
             self.q_psd[self.layout["baro_bias"]] = cfg.baro.bias_psd_m2ps
         if "heading_bias" in self.layout:
@@ -230,7 +238,7 @@ class NavFilter:
         put("gamma", [s.gamma_rad] * 3)
         put("tau_rvs", s.tau_rvs_s)
         put("k_rvs", s.k_rvs)
-        put("wind", [self.cfg.drag.wind_sigma_mps] * 2)
+        put("wind", [self.cfg.wind.wind_sigma_mps] * 2)
         put("drag_mu", [self.cfg.drag.mu_sigma_per_s] * 2)
         put("drag_c", [self.cfg.drag.offset_sigma_mps2] * 2)
         put("baro_bias", self.cfg.baro.bias_sigma_m)
