@@ -15,7 +15,7 @@ from drivers.samples import AttitudeReference, BaroPressure, DopplerVelocity, Gn
 from .aiding.baro import BaroControl
 from .aiding.drag import DragControl
 from .aiding.gnss import GnssEpoch
-from .aiding.ground import GroundHeight
+from .aiding.ground import REST_SPEED_MPS, GroundHeight
 from .aiding.gnss_control import GnssControl
 from .aiding.heading import HeadingControl
 from .aiding.sideslip import SideslipControl
@@ -387,7 +387,7 @@ class FusionCore:
         st = self.filter.ins.state
         self.ground.push(float(st.h_m[0]), at_rest=(
             (self.modes.mode == "gnss" or self.baro is not None) and self._imu_still(dth / dt, dv / dt)
-            and float(np.linalg.norm(st.v_n_mps[0])) <= self.cfg.alignment.max_still_speed_mps))
+            and float(np.linalg.norm(st.v_n_mps[0])) <= REST_SPEED_MPS))
         # the drag model maps body to NED velocity: not before the heading is known
         if (self.drag is not None and not self.gnss.heading_pending[0]
                 and self.drag.push(self.filter, dv, dt, height_aided=self.modes.mode == "gnss")):
@@ -507,7 +507,7 @@ class FusionCore:
         nav0 = NavState(np.array([lat]), np.array([lon]), np.array([h]), np.array([v_n], float),
                         np.asarray(q_nb, float).reshape(1, 4))
         if self.ground is None:             # the first alignment; a re-alignment keeps it
-            self.ground = GroundHeight(h)
+            self.ground = GroundHeight(h, known=f_b is not None)
         self.filter = NavFilter(fcfg, nav0, 1.0 / self.cfg.imu_rate_hz, t0_s=t_s,
                                 sampled_rates=self._imu_rate_samples)
         if self.prior:

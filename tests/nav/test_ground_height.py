@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+import numpy as np
+
 from kns_service.aiding.ground import HOVER_MIN_M, GroundHeight
 
 
@@ -25,3 +27,11 @@ def test_ground_follows_rest_below_and_near_it_only():
     # AND standing within HOVER_MIN_M of it (the fix's wander, a landing nearby) is
     g.push(589.2 + 0.9 * HOVER_MIN_M, at_rest=True)
     assert g.h_m == pytest.approx(589.2 + 0.9 * HOVER_MIN_M)
+
+
+def test_aligned_in_motion_the_ground_is_unknown():
+    # a still hover after an alignment in flight is no ground: airborne throughout
+    g = GroundHeight(155.0, known=False)
+    for h in (155.2, 152.3, 152.3):
+        g.push(h, at_rest=True)
+    assert g.h_m == -np.inf

@@ -162,11 +162,11 @@ def test_real_tlog_counts_corruption_and_replays():
 
 def test_real_tlog_outages_held_by_the_drag():
     """30 s outages every 30 s (two runs of outages 60 s apart from 20 s after the first
-    GNSS fusion, as benchmarks/real_logs_table.py). The first 3D fix (4 satellites, at
-    64 s, on the ground) is 9 m above the heights of the next minutes. Taken as the
-    ground, it made the flight look "on the ground" to the drag model (353 drag updates
-    over the log): 17 of 32 windows won, median 333 m. The ground now follows the INS
-    height at rest (aiding.ground)."""
+    GNSS fusion, as benchmarks/real_logs_table.py). The copter is carried by hand at its
+    first 3D fix (4 satellites, 64 s), 9 m above the heights of the next minutes, and KNS
+    aligns in motion there. Taken as the ground, that height made the flight look "on the
+    ground" to the drag model (353 drag updates over the log): 17 of 32 windows won,
+    median 333 m. Aligned in motion, the ground is now unknown (aiding.ground)."""
     log = read_log(REAL_TLOG)
     cfg = load_fusion_config("consumer-mems")
     base = replay_log(log, cfg, ReplayOptions()).summary
@@ -181,7 +181,7 @@ def test_real_tlog_outages_held_by_the_drag():
                  if np.isfinite(o.kns_drift_h_m)]
     kns, dr, sigma = np.array(ends).T
     assert len(ends) >= 30
-    # measured: 29 of 32 won, median 28 m against 450 m, error/sigma rms 0.53
-    assert np.mean(kns < dr) >= 0.85, (kns, dr)
+    # measured: 32 of 32 won, median 18 m against 360 m, error/sigma rms 0.91
+    assert np.mean(kns < dr) >= 0.9, (kns, dr)
     assert np.median(kns) < 60.0
     assert 0.3 <= np.sqrt(np.mean((kns / sigma) ** 2)) <= 1.5, kns / sigma
