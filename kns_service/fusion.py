@@ -384,9 +384,9 @@ class FusionCore:
             return
         self.filter.propagate(dth[None], dv[None], dt)
         self.filter.t_s = t_s
-        st = self.filter.ins.state
-        self.ground.push(float(st.h_m[0]), at_rest=(
-            (self.modes.mode == "gnss" or self.baro is not None) and self._imu_still(dth / dt, dv / dt)
+        st, still = self.filter.ins.state, self._imu_still(dth / dt, dv / dt)
+        self.ground.push(float(st.h_m[0]), still, at_rest=(
+            still and (self.modes.mode == "gnss" or self.baro is not None)
             and float(np.linalg.norm(st.v_n_mps[0])) <= REST_SPEED_MPS))
         # the drag model maps body to NED velocity: not before the heading is known
         if (self.drag is not None and not self.gnss.heading_pending[0]
@@ -536,7 +536,7 @@ class FusionCore:
         if fcfg.drag.enabled and "drag_mu" in self.filter.layout:
             self.drag = DragControl(fcfg.drag, self.ground, monitor=self.spoof)
             self.modes.inertial_aid = "rotor-drag aided while airborne"
-        elif fcfg.sideslip.enabled and "wind" in self.filter.layout:
+        if fcfg.sideslip.enabled and "wind" in self.filter.layout:
             self.sideslip = SideslipControl(fcfg.sideslip)
             self.modes.inertial_aid = "zero-sideslip aided in flight"
         g = self.cfg.alignment.gsf

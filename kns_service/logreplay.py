@@ -165,17 +165,20 @@ def config_for_log(cfg: FusionConfig, log: LogData, imu_rate_hz: float,
     vehicle = log.meta.get("vehicle") if options.vehicle == "auto" else options.vehicle
     drag = {"multirotor": True, "other": False}.get(
         options.vehicle, fcfg.drag.enabled or log.meta.get("vehicle") == "multirotor")
-    drag = drag and fcfg.mode == "full"
+    fixed_wing = vehicle == "fixed_wing" and fcfg.mode == "full"
+    drag = drag and fcfg.mode == "full" and not fixed_wing
+    sideslip = (fixed_wing or fcfg.sideslip.enabled) and not drag
     note["vehicle"] = vehicle
     note["rotor_drag"] = drag
     if vehicle == "multirotor":            # a multirotor need not move along its nose
         align = replace(align, gsf=replace(align.gsf, forward_motion=False))
-    fcfg = replace(fcfg, drag=replace(fcfg.drag, enabled=drag))
+    fcfg = replace(fcfg, drag=replace(fcfg.drag, enabled=drag),
+                   sideslip=replace(fcfg.sideslip, enabled=sideslip))
     # a fixed-wing turns for minutes at a time: a gyro scale error times the turn rate
     # is then a steady rate error, which without the scale states the bias states take
     # (and carry wrongly into the next turn); in a hover the scales are not observable
-    if vehicle == "fixed_wing" and fcfg.mode == "full":
-        fcfg = replace(fcfg, scale_factors=True, sideslip=replace(fcfg.sideslip, enabled=True))
+    if fixed_wing:
+        fcfg = replace(fcfg, scale_factors=True)
     note["scale_factors"] = fcfg.scale_factors
     note["sideslip"] = fcfg.sideslip.enabled
     return replace(cfg, imu_rate_hz=rate, alignment=align, filter=fcfg), note

@@ -58,7 +58,8 @@ class DragConfig:
                                            "of north and east); beyond, considered only")
     min_height_m: float = param(1.0, min=0.0, unit="m",
                                 doc="airborne (fused) while this far above the ground "
-                                    "(aiding.ground: the INS height where it stood); "
+                                    "(aiding.ground: the INS height where it stood; "
+                                    "unknown after an alignment in motion: airborne); "
                                     "judged only while the height is GNSS-aided")
 
 

@@ -1,13 +1,16 @@
 """The height of the ground a vehicle stands on, for the aids that apply on the ground or
 off it only (the rotor drag fuses airborne, the zero-velocity update on the ground).
 
-Aligned at rest, the ground is the INS height there, and it follows the INS height
-whenever the vehicle is at rest again (a still IMU sample, the INS speed below
-REST_SPEED_MPS, the height aided) no higher than HOVER_MIN_M above it. Above that, a
-vehicle at rest is hovering: an IMU cannot tell a still hover from standing. It is kept
-through re-alignments: one made in a still hover (the loiter log's, after its gap) is not
-at ground height. Why it follows: the aligning fix's height can be metres off, and the
-INS height converges as fixes are fused; and a vehicle lands where it likes.
+Aligned at rest, the ground starts at the INS height there. It moves to the INS height
+whenever the vehicle is at rest (a still IMU sample, the INS speed below REST_SPEED_MPS,
+the height aided) no higher than HOVER_MIN_M above it: up or down until the vehicle
+first moves (the aligning fix's height can be metres off, and the INS height converges
+as fixes are fused), down only after that. Above HOVER_MIN_M a vehicle at rest is
+hovering: an IMU cannot tell a still hover from standing. Below the ground it cannot
+be, so the ground was too high: GNSS heights wander by metres over a flight (the loiter
+log's copter hovered 3.6 m below its take-off height after its gap). Up would let a slow
+climb carry the ground along. The ground is kept through re-alignments: one made in a
+still hover (that log's, after the gap) is not at ground height.
 
 Aligned in motion, the vehicle may be flying at any height, and a still hover is no proof
 of standing: the ground is unknown, below everything, and the vehicle airborne. The
@@ -28,13 +31,20 @@ class GroundHeight:
 
     def __init__(self, h_m: float, known: bool = True):
         """``h_m``: the INS height at the first alignment; ``known``: it was made at rest.
-        Aligned in motion the vehicle may be flying at any height: the ground is unknown
-        (below everything: airborne) for good, since at rest (a still hover) is then no
-        proof of standing."""
+        Aligned in motion the vehicle may be flying at any height, and a still hover is
+        no proof of standing: the ground is unknown (below everything: airborne) for good."""
         self.h_m = float(h_m) if known else -np.inf
+        self.moved = False            # the IMU has moved since the alignment
 
-    def push(self, h_ins_m: float, at_rest: bool) -> None:
-        """One IMU sample. ``at_rest``: the sample passes the alignment's stationarity
-        test, the INS speed is below REST_SPEED_MPS and its height is aided."""
-        if at_rest and h_ins_m < self.h_m + HOVER_MIN_M:
+    def push(self, h_ins_m: float, imu_still: bool, at_rest: bool) -> None:
+        """One IMU sample: ``imu_still`` by the alignment's stationarity test; ``at_rest``:
+        still, the INS speed below REST_SPEED_MPS, its height aided. At rest no higher
+        than HOVER_MIN_M above the ground, the ground is the INS height. Until the
+        vehicle first moves, up or down (the aligning fix's height converging); after
+        that, down only: a vehicle at rest below the ground says the ground is lower
+        (GNSS heights wander by metres in a flight), while up would let a slow climb
+        carry the ground with it."""
+        self.moved |= not imu_still
+        if (at_rest and h_ins_m < self.h_m + HOVER_MIN_M
+                and (not self.moved or h_ins_m < self.h_m)):
             self.h_m = float(h_ins_m)

@@ -113,6 +113,11 @@ class FilterConfig:
         heading = ("heading_bias",) if self.heading.enabled else ()
         return FULL_BLOCKS[:5] + extra + FULL_BLOCKS[5:] + rvs + drag + baro + heading
 
+    def __post_init__(self):
+        if self.drag.enabled and self.sideslip.enabled:
+            raise ValueError("drag.enabled and sideslip.enabled: give one of them (the rotor "
+                             "drag is a multirotor's model, zero sideslip a fixed-wing's)")
+
     @property
     def wind(self):
         """The model that owns the wind states' prior (wind_sigma_mps, wind_psd_m2ps3):

@@ -62,3 +62,9 @@ def test_sideslip_control_fuses_each_period_while_flying(paper_gnss_trajectory):
     assert ctl.updates == 3 and sum(fused) == 3
     f.ins.state.v_n_mps[:] = (3.0, 4.0, 0.0)                # 5 m/s: taxiing, not flying
     assert not any(ctl.push(f, 0.01) for _ in range(300)) and ctl.updates == 3
+
+
+def test_drag_and_sideslip_exclude_each_other():
+    from kns_service.aiding.drag import DragConfig
+    with pytest.raises(ValueError, match="drag.enabled and sideslip.enabled"):
+        FilterConfig(drag=DragConfig(enabled=True), sideslip=SideslipConfig(enabled=True))
