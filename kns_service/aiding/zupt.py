@@ -4,8 +4,9 @@ free-inertial solution drifted by hundreds of metres a minute in a GNSS outage).
 Stationary is judged from the raw IMU over a window (``window_s``): the largest body rate
 below ``max_rate_dps`` and every specific-force magnitude within ``max_accel_dev_mps2`` of
 the window's mean -- and on the ground: the INS height within ``max_height_m`` of the
-ground height (aiding.ground; unknown after an alignment in motion: never on the ground) (an IMU alone cannot tell standing from steady cruise or a still hover,
-where |f| = g and the rates vanish too). The height is judged while it is aided (GNSS or
+ground height (aiding.ground; unknown after an alignment in motion: never on the ground).
+An IMU alone cannot tell standing from steady cruise or a still hover, where |f| = g and
+the rates vanish too. The height is judged while it is aided (GNSS or
 the barometer) and the decision kept while it is not.
 
 Measurements over a stationary window (compensated increments, the INS at its middle):

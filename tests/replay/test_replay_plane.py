@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from drivers.logs import read_log
-from kns_service.logreplay import (DEFAULT_PROFILE, Outage, ReplayOptions, load_fusion_config,
-                                   replay_log)
+from kns_service.logreplay import DEFAULT_PROFILE, ReplayOptions, load_fusion_config, replay_log
+from tests.replay.outage_windows import tiled_outage_ends
 
 PLANE = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs" / \
     "arduplane-3.1.2-pxf-329.bin"
@@ -35,15 +35,8 @@ def test_plane_scale_states_tilt_and_outages():
     assert s["vs_autopilot"]["tilt_all_deg"]["rms"] <= 5.0
     assert s["vs_gps"]["horizontal_m"]["rms"] < 0.7           # 0.77 m without the scales
     assert any("below 20 Hz" in w for w in s["warnings"])
-    ends = []
-    for phase in (0.0, 30.0):
-        starts = np.arange(FIRST_OUTAGE_S + phase, s["duration_s"] - 30.0, 60.0)
-        r = replay_log(log, cfg, ReplayOptions(outages=tuple(Outage(float(t), 30.0)
-                                                             for t in starts)))
-        ends += [(o.kns_drift_h_m, o.dr_drift_h_m, o.kns_sigma_h_m) for o in r.outages
-                 if np.isfinite(o.kns_drift_h_m)]
-    kns, dr, sigma = np.array(ends).T
-    assert len(ends) >= 18
+    kns, dr, sigma = tiled_outage_ends(log, cfg, FIRST_OUTAGE_S, s["duration_s"])
+    assert len(kns) >= 18
     # 18 of 19 windows won, median 62 m against 300 m, error/sigma rms 0.71 (15 of 19,
     # 157 m and 0.75 without the sideslip model; 12 of 19 and 1.22 without the scales and
     # the sampling error too)

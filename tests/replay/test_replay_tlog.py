@@ -25,8 +25,9 @@ from drivers.logs import read_log
 from drivers.logs.tlog import tlog_records
 from drivers.counters import Counters
 from drivers.samples import GnssFix, ImuSample
-from kns_service.logreplay import Outage, ReplayOptions, load_fusion_config, replay_log
+from kns_service.logreplay import ReplayOptions, load_fusion_config, replay_log
 from kns_service.replay import ReplayResult, tlog_chunks
+from tests.replay.outage_windows import tiled_outage_ends
 
 LOGS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "logs"
 REAL_TLOG = LOGS / "arducopter-flight.tlog"
@@ -172,15 +173,8 @@ def test_real_tlog_outages_held_by_the_drag():
     base = replay_log(log, cfg, ReplayOptions()).summary
     assert base["fusion_counters"]["drag"] > 1000
     first_s = next(t["t_s"] for t in base["mode_transitions"] if t["to"] == "gnss")
-    ends = []
-    for phase in (0.0, 30.0):
-        starts = np.arange(first_s + 20.0 + phase, base["duration_s"] - 30.0, 60.0)
-        r = replay_log(log, cfg, ReplayOptions(outages=tuple(Outage(float(t), 30.0)
-                                                             for t in starts)))
-        ends += [(o.kns_drift_h_m, o.dr_drift_h_m, o.kns_sigma_h_m) for o in r.outages
-                 if np.isfinite(o.kns_drift_h_m)]
-    kns, dr, sigma = np.array(ends).T
-    assert len(ends) >= 30
+    kns, dr, sigma = tiled_outage_ends(log, cfg, first_s + 20.0, base["duration_s"])
+    assert len(kns) >= 30
     # measured: 32 of 32 won, median 18 m against 360 m, error/sigma rms 0.91
     assert np.mean(kns < dr) >= 0.9, (kns, dr)
     assert np.median(kns) < 60.0
