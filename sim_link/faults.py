@@ -214,6 +214,7 @@ class FaultProxy:
         self._peer: tuple | None = None
         self._held: list[bytes] = []
         self._burst_until: float | None = None
+        self.bursts: list[tuple[float, float]] = []
         self._reorder_slot: bytes | None = None
         self.stats: dict[str, int] = {"up": 0, "down": 0, "up_forwarded": 0, "down_forwarded": 0}
         self.applied: dict[str, int] = {f.kind: 0 for f in self.faults}
@@ -298,9 +299,11 @@ class FaultProxy:
         self.applied["burst"] += 1
         if self._burst_until is None and hold_s > 0:
             self._burst_until = loop.time() + hold_s
+            self._burst_from_s = self._sim_time()
             loop.call_later(hold_s, self._release)
 
     def _release(self) -> None:
+        self.bursts.append((self._burst_from_s, self._sim_time()))
         held, self._held, self._burst_until = self._held, [], None
         for d in held:
             self._forward(d)

@@ -6,8 +6,9 @@ daemon and the emulator over loopback UDP, the fault proxy between them
 WHEN the FC link stalls for 0.5, 1.5 and 5 wall seconds (5, 15 and 50 s of flight), its
 frames then released at once
 THEN no clock model restarts (lateness is not a restart), nothing is lost, the backlog is
-caught up with its stale outputs skipped (the outputs go quiet while their data are older
-than ``output.max_age_s``, and resume within five stall lengths), and the horizontal error
+caught up with its stale outputs skipped (no output is stamped inside a held span, the
+span the proxy measured in flight time; outputs resume within 2.5 held spans of its end),
+and the horizontal error
 of every output at its own time stamp stays within 2.5 m of truth (this flight's GNSS alone
 is 1.5-1.9 m off before the first stall).
 """
@@ -25,15 +26,21 @@ pytestmark = pytest.mark.skipif(not LOOPBACK.exists(), reason="config/loopback.t
 
 SPEEDUP = 10.0
 HOLD_S = 12.0
-STALLS = ((30.0, 0.5), (70.0, 1.5), (120.0, 5.0))     # (s of motion, wall s held)
+STALLS = ((30.0, 0.5), (70.0, 1.5), (110.0, 5.0))     # (s of motion, wall s held)
+MOTION_S = 300.0                                      # room for the last catch-up bound
 SETTLED_S = 20.0                                      # errors judged from here (s of motion)
 BOUND_M = 2.5
-CATCH_UP_STALLS = 5.0                                 # resumed within this many stall lengths
+# resumed within this many held spans of a span's end. The catch-up is CPU bound: at x10
+# the inputs take ~0.2 of a core, and beside three busy loops on two cores the daemon
+# resumed 1.4 held spans after each of the three stalls
+CATCH_UP_SPANS = 2.5
 
 
 def test_link_stalls_are_lateness_not_clock_restarts(tmp_path):
-    faults = tuple(Fault("burst", t, 0.05, value=hold) for t, hold in STALLS)
-    r = fly(fault_flight_scenario(), tmp_path, speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
+    # a window of 1 s of flight (0.1 wall s, shorter than any hold: one burst each) that a
+    # datagram falls in even from a starved emulator
+    faults = tuple(Fault("burst", t, 1.0, value=hold) for t, hold in STALLS)
+    r = fly(fault_flight_scenario(MOTION_S), tmp_path, speedup=SPEEDUP, hold_s=HOLD_S, faults=faults,
             overrides={"fusion": {"alignment": {"static_s": 10.0}},
                        "output": {"global_position_rate_hz": 50.0}}, timeout_s=150.0)
     assert r.returncode == 0, r.log[-3000:]
@@ -57,11 +64,14 @@ def test_link_stalls_are_lateness_not_clock_restarts(tmp_path):
     # 50 Hz wall at x10: <= 5 per s of flight; a starved daemon builds fewer (it lags)
     assert settled.sum() > 30
     assert np.nanmax(err_h) <= BOUND_M, f"max horizontal error {np.nanmax(err_h):.2f} m"
-    # the outputs went quiet over each stall and its catch-up, and resumed in bounded time
-    for t0, hold in STALLS:
-        held_s = hold * SPEEDUP                          # flight s held
-        quiet = t_m[(t_m > t0) & (t_m < t0 + held_s)]
-        assert quiet.size == 0, f"outputs of stale data during the stall at {t0} s"
-        resumed = t_m[t_m >= t0 + held_s]
-        assert resumed.size and resumed[0] <= t0 + held_s + CATCH_UP_STALLS * held_s, \
-            f"not caught up after the stall at {t0} s: next output at {resumed[:1]} s"
+    # the outputs went quiet over each held span and its catch-up, and resumed in bounded
+    # time (the spans in flight time as the emulator flew them: a starved emulator flies
+    # less than hold x speed-up)
+    assert len(r.proxy.bursts) == len(STALLS), r.proxy.bursts
+    for t0, t1 in r.proxy.bursts:
+        assert t1 + CATCH_UP_SPANS * (t1 - t0) < MOTION_S
+        quiet = t_m[(t_m > t0) & (t_m < t1)]
+        assert quiet.size == 0, f"{quiet.size} outputs stamped inside the stall {t0:.1f}-{t1:.1f} s"
+        resumed = t_m[t_m >= t1]
+        assert resumed.size and resumed[0] <= t1 + CATCH_UP_SPANS * (t1 - t0), \
+            f"not caught up after the stall {t0:.1f}-{t1:.1f} s: next output at {resumed[:1]} s"
