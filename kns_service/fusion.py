@@ -269,6 +269,8 @@ class FusionCore:
                 self._push_baro(sample, t_valid_s)
             if self.filter is not None:
                 self._note_consistency()
+        if self.filter is not None:
+            self._note_spoofing(t_valid_s)
         if self.t_s is not None:
             self.modes.tick(self.t_s)
 
@@ -523,6 +525,7 @@ class FusionCore:
         # the yaw estimator aligns a pending heading; a known one is checked against the
         # GNSS track at acquisition as before (GnssControl, gnss_heading_alignment)
         self.spoof = SpoofMonitor(fcfg.spoofing, 1)
+        self._spoof_seen = (0, 0)            # the monitor's detections, readmissions announced
         self.gnss = GnssControl(fcfg, 1, heading_unknown=pending,
                                 heading_aligner="external" if pending else "velocity",
                                 monitor=self.spoof)
@@ -671,7 +674,6 @@ class FusionCore:
         g, mon = self.gnss, self.spoof
         was_acquired = bool(g.acquired[0])
         diverged = int(g.divergence_resets[0])
-        detections, readmissions = int(mon.detections[0]), int(mon.readmissions[0])
         if fix.spoofing_state in RECEIVER_SPOOFING_STATES:
             mon.receiver_flag(t_s, True, f"the receiver reports spoofing (spoofDetState "
                                          f"{fix.spoofing_state})")
@@ -696,20 +698,32 @@ class FusionCore:
             self.notices.append((t_s, "warning", (
                 f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
                 f"innovation gate with a good fix, no independent aid; reset to GNSS")))
-        if mon.detections[0] != detections:
-            self.counters["spoofing_detections"] += 1
-            self.notices.append((t_s, "critical", (
-                f"gnss spoofing suspected: {mon.evidence[0]} (onset {mon.onset_s[0]:.1f} s); "
-                f"GNSS refused, KNS's own solution goes on")))
-        if mon.readmissions[0] != readmissions:
-            self.notices.append((t_s, "info", (
-                f"GNSS re-admitted: it agreed with the INS for {mon.cfg.readmit_s:g} s")))
+        self._note_spoofing(t_s)
         if mon.suspected[0]:
             self.modes.gnss_refused(t_s, mon.evidence[0])
         elif g.consecutive_rejections[0] == 0:
             self.modes.gnss_fused(t_s)
         else:
             self.modes.gnss_rejected(t_s)
+
+    def _note_spoofing(self, t_s: float) -> None:
+        """A detection of the spoofing monitor since the last look -- by any evidence: the
+        GNSS epoch's refused fixes or receiver flag, the pull tests of the Doppler and of the
+        rotor drag -- is counted, announced at critical and leaves the mode ``gnss`` now;
+        a re-admission is announced."""
+        mon = self.spoof
+        detections, readmissions = int(mon.detections[0]), int(mon.readmissions[0])
+        if detections != self._spoof_seen[0]:
+            self.counters["spoofing_detections"] += detections - self._spoof_seen[0]
+            self.notices.append((t_s, "critical", (
+                f"gnss spoofing suspected: {mon.evidence[0]} (onset {mon.onset_s[0]:.1f} s); "
+                f"GNSS refused, KNS's own solution goes on")))
+            if mon.suspected[0]:
+                self.modes.gnss_refused(t_s, mon.evidence[0])
+        if readmissions != self._spoof_seen[1]:
+            self.notices.append((t_s, "info", (
+                f"GNSS re-admitted: it agreed with the INS for {mon.cfg.readmit_s:g} s")))
+        self._spoof_seen = (detections, readmissions)
 
     def _push_rvs(self, s, t_s: float) -> None:
         self.counters["rvs"] += 1
