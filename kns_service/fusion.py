@@ -5,6 +5,7 @@ Pure: no I/O, no clock reads (time is what the caller hands in); a terrain grid 
 when configured, is read once at construction."""
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field, replace
 
@@ -32,6 +33,8 @@ from .nav.attitude import euler_to_quat, quat_mul, quat_normalize, quat_to_dcm, 
 from .nav.earth import G0_MPS2
 from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
+from .nav import earth
+from .rollback import History
 
 TEST_RATIO_MAX_AGE_S = 5.0        # fusion-timeline s: an older test ratio is not reported
 _NO_RATIOS = (float("nan"),) * 4
@@ -54,6 +57,14 @@ TILT_MONITOR_PERIOD_S = 0.02    # the monitor levels on increments summed to thi
 # what an inconsistent update scales in the reported covariance (h, v: horizontal and
 # vertical position; vel; att); one not listed scales all four
 INCONSISTENCY_SCALES = {"radar_alt": ("v",), "gnss_pos": ("h", "v")}
+ROLLBACK_SNAPSHOT_S = 5.0       # fusion s between the snapshots a rollback restores
+# the re-run blocks the daemon's fusion loop: at most this many IMU samples back (about
+# 0.8 s of CPU here, benchmarks/bench_rollback.py; the health watchdog's stall limit is 2 s)
+ROLLBACK_MAX_IMU_SAMPLES = 6000
+# what a rollback does not restore (FusionCore._nav_state)
+NOT_ROLLED_BACK = frozenset({"cfg", "prior", "warm_started", "modes", "counters", "notices",
+                             "headings", "spoof", "terrain", "reset_counter", "_spoof_seen",
+                             "_history", "_announced", "_inconsistent_since"})
 
 
 @dataclass(frozen=True)
@@ -214,7 +225,7 @@ class FusionCore:
                          "heading": 0, "heading_fused": 0, "baro": 0, "baro_fused": 0,
                          "zupt": 0,
                          "time_uncertain": 0, "inconsistent_spells": 0,
-                         "spoofing_detections": 0, "realignments": 0}
+                         "spoofing_detections": 0, "rollbacks": 0, "realignments": 0}
         self.terrain = cfg.terrain.build()
         self.rvs: RvsControl | None = None
         self.drag: DragControl | None = None
@@ -248,12 +259,27 @@ class FusionCore:
         self._monitor_sum = [np.zeros(3), np.zeros(3), 0.0]   # dtheta, dv, dt not yet pushed
         # where each heading came from: {"t_s", "source", "yaw_deg", "sigma_deg"}
         self.headings: list[dict] = []
+        sp = cfg.filter.spoofing
+        horizon_s = min(sp.rollback_max_s, ROLLBACK_MAX_IMU_SAMPLES / cfg.imu_rate_hz)
+        self._history = (History(horizon_s, ROLLBACK_SNAPSHOT_S)
+                         if sp.enabled and horizon_s > 0 else None)
 
     # --- the input gate -------------------------------------------------------------
     def push(self, sample, t_valid_s: float) -> None:
         """One sample at its valid time on the fusion timeline: IMU samples in increasing
         time, an aiding sample possibly behind the last IMU sample (a late arrival: its
         measurement model reads the INS history at its time)."""
+        h = self._history
+        if h is not None and self.filter is not None:
+            if isinstance(sample, ImuSample) and h.due(t_valid_s):
+                h.snapshot(t_valid_s, self._nav_state(), self._shared())
+            h.record(sample, t_valid_s)
+        self._dispatch(sample, t_valid_s)
+        if self.filter is not None:
+            self._note_spoofing(t_valid_s)
+
+    def _dispatch(self, sample, t_valid_s: float) -> None:
+        """One sample to its handler (push, and a rollback's re-run)."""
         if isinstance(sample, ImuSample):
             self._push_imu(sample, t_valid_s)
         else:
@@ -269,10 +295,53 @@ class FusionCore:
                 self._push_baro(sample, t_valid_s)
             if self.filter is not None:
                 self._note_consistency()
-        if self.filter is not None:
-            self._note_spoofing(t_valid_s)
         if self.t_s is not None:
             self.modes.tick(self.t_s)
+
+    # --- the rollback at a spoofing detection ------------------------------------------
+    def _nav_state(self) -> dict:
+        """The attributes a rollback restores: the navigation state (filter, aiding
+        controls, alignment machinery), not what was said (modes, notices, counters,
+        headings), the configuration, the terrain or the spoofing monitor."""
+        return {k: v for k, v in vars(self).items() if k not in NOT_ROLLED_BACK}
+
+    def _shared(self) -> dict:
+        """Objects a snapshot shares with the live core (deepcopy memo)."""
+        return {id(o): o for o in (self.spoof, self.terrain, self.cfg)}
+
+    def _roll_back(self, t_s: float) -> None:
+        """A detection at ``t_s``: the navigation state of the latest snapshot before GNSS
+        was last known clean (SpoofMonitor.clean_until_s; at most ``spoofing.rollback_max_s``
+        back, and ROLLBACK_MAX_IMU_SAMPLES) is restored
+        and every sample pushed since re-run, GNSS refused by the monitor -- the spoof's
+        pull on the solution is removed. A position step: ``reset_counter`` counts it;
+        announced with how far the solution moved."""
+        got = self._history.before(float(self.spoof.clean_until_s[0]), self._shared())
+        if got is None:
+            return
+        t_snap, state, samples = got
+        before = self.solution()
+        live = (self.modes, self.counters, self.notices, self.headings, self._history)
+        self.modes = copy.deepcopy(self.modes)            # what the re-run says is not said
+        self.counters, self.notices, self.headings = dict(self.counters), [], list(self.headings)
+        self._history = None
+        vars(self).update(state)
+        for t, sample in samples:
+            self._dispatch(sample, t)
+        self.modes, self.counters, self.notices, self.headings, self._history = live
+        self._history.clear()
+        self.counters["rollbacks"] += 1
+        after = self.solution()
+        if after is None or before is None:
+            return
+        self.reset_counter += 1
+        d = earth.position_error_ned_m(np.array([after.lat_rad]), np.array([after.lon_rad]),
+                                       np.array([after.h_m]), np.array([before.lat_rad]),
+                                       np.array([before.lon_rad]), np.array([before.h_m]))[0]
+        self.notices.append((t_s, "warning", (
+            f"rolled back to {t_snap:.1f} s, when GNSS was last known clean, and re-ran "
+            f"{t_s - t_snap:.0f} s of the other sensors without GNSS: the solution moved "
+            f"{float(np.hypot(d[0], d[1])):.1f} m")))
 
     def _push_heading(self, r: AttitudeReference, t_s: float) -> None:
         """The autopilot's yaw as a heading measurement (aiding.heading), once the INS
@@ -615,6 +684,8 @@ class FusionCore:
         self._divergences.clear()
         self._inconsistent_since.clear()
         self._announced.clear()
+        if self._history is not None:
+            self._history.clear()              # not to roll back into the old attitude
         self.modes.realigning(t_s, why)
         self.notices.append((t_s, "warning", f"attitude re-initialised: {why}; aligning again"))
 
@@ -698,7 +769,6 @@ class FusionCore:
             self.notices.append((t_s, "warning", (
                 f"solution diverged: {g.reacquire_after} GNSS fixes in a row outside the "
                 f"innovation gate with a good fix, no independent aid; reset to GNSS")))
-        self._note_spoofing(t_s)
         if mon.suspected[0]:
             self.modes.gnss_refused(t_s, mon.evidence[0])
         elif g.consecutive_rejections[0] == 0:
@@ -720,6 +790,8 @@ class FusionCore:
                 f"GNSS refused, KNS's own solution goes on")))
             if mon.suspected[0]:
                 self.modes.gnss_refused(t_s, mon.evidence[0])
+                if self._history is not None:
+                    self._roll_back(t_s)
         if readmissions != self._spoof_seen[1]:
             self.notices.append((t_s, "info", (
                 f"GNSS re-admitted: it agreed with the INS for {mon.cfg.readmit_s:g} s")))

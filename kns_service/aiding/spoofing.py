@@ -78,6 +78,13 @@ class SpoofConfig:
                                                "tail); set from the nominal Monte Carlo")
     arm_after_s: float = param(60.0, min=0.0, max=3600.0, unit="s",
                                doc="the pull test waits this long after a GNSS acquisition")
+    rollback_max_s: float = param(
+        60.0, min=0.0, max=600.0, unit="s",
+        doc="at a detection the fusion core goes back to its state when GNSS was last "
+            "known clean, at most this far (and 6000 IMU samples: 60 s at 100 Hz), and re-runs "
+            "the other sensors without GNSS, the spoof's pull removed; the re-run blocks "
+            "the fusion loop for its CPU time, about 1/70 of the span at 100 Hz; "
+            "0 = no rollback")
     readmit_s: float = param(30.0, min=0.0, max=3600.0, unit="s",
                              doc="a suspected receiver is fused again after agreeing with "
                                  "the INS this long")
@@ -156,6 +163,8 @@ class SpoofMonitor:
         self.B = batch
         self.suspected = np.zeros(batch, bool)
         self.onset_s = np.full(batch, np.nan)          # estimated onset of the current spell
+        self._declared_s = np.full(batch, np.nan)      # ... and its detection
+        self.clean_until_s = np.full(batch, np.nan)    # GNSS clean until then (rollback)
         self.detected_s = np.full(batch, np.nan)       # first detection
         self.detections = np.zeros(batch, int)
         self.readmissions = np.zeros(batch, int)
@@ -200,7 +209,7 @@ class SpoofMonitor:
             speed = np.hypot(p.m[:, 0], p.m[:, 1])
             az = np.degrees(np.arctan2(p.m[:, 1], p.m[:, 0])) % 360.0
             for b in np.flatnonzero(alarm):
-                self._declare(b, t_s, p.quiet_s[b] - self.cfg.window_s, (
+                self._declare(b, t_s, p.quiet_s[b] - self.cfg.window_s, p.quiet_s[b], (
                     f"the {EVIDENCE_NAMES.get(name, name)} disagrees with GNSS by "
                     f"{speed[b]:.2f} m/s towards {az[b]:.0f} deg"))
 
@@ -243,7 +252,7 @@ class SpoofMonitor:
             return
         for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
             if aid[b] in WITNESS_AIDS:
-                self._declare(b, t_s, first_refused_s[b], (
+                self._declare(b, t_s, first_refused_s[b], first_refused_s[b], (
                     f"fixes in a row outside the innovation gate, "
                     f"the {aid[b]} confirms the INS"))
 
@@ -254,14 +263,15 @@ class SpoofMonitor:
             return
         self._agree_since[np.asarray(mask, bool)] = np.nan
         for b in np.flatnonzero(np.asarray(mask, bool) & ~self.suspected):
-            self._declare(b, t_s, t_s, evidence)
+            self._declare(b, t_s, t_s, t_s, evidence)
 
     def gnss_agreement(self, t_s: float, agree, mask, dv_n_mps, S_n) -> np.ndarray:
         """A fix of a suspected receiver for the realizations ``mask``: ``agree`` (B,) inside
         the gates, its horizontal velocity innovation ``dv_n_mps`` (B, 2) m/s with
         covariance ``S_n`` (B, 2, 2); returns the realizations re-admitted now (agreeing
         ``readmit_s`` without a break)."""
-        mask = np.asarray(mask, bool) & self.suspected
+        # fixes from before the detection (a rollback's re-run) do not count
+        mask = np.asarray(mask, bool) & self.suspected & (t_s > self._declared_s)
         p = self._refused
         self._ewma(p, t_s, dv_n_mps, S_n, mask)
         agree = np.asarray(agree, bool) & (p.g() <= READMIT_G)
@@ -286,8 +296,14 @@ class SpoofMonitor:
                        + ((1.0 - lam) ** 2)[:, None, None] * S, p.V)
         p.t_s = np.where(use, t_s, p.t_s)
 
-    def _declare(self, b: int, t_s: float, onset_s: float, evidence: str) -> None:
+    def _declare(self, b: int, t_s: float, onset_s: float, clean_s: float,
+                 evidence: str) -> None:
+        """Spoofing suspected in realization ``b`` at ``t_s``: the estimated onset, and the
+        latest time the evidence still had GNSS clean (the pull test: its statistic at its
+        mean; a rollback goes back to it)."""
         self.suspected[b] = True
+        self._declared_s[b] = t_s
+        self.clean_until_s[b] = clean_s if np.isfinite(clean_s) else t_s
         self.onset_s[b] = onset_s if np.isfinite(onset_s) else t_s
         if not np.isfinite(self.detected_s[b]):
             self.detected_s[b] = t_s
