@@ -5,8 +5,8 @@
 then the push of the next sample timed -- the restore of the snapshot and the re-run of
 every sample since. Prints one JSON object:
 
-- ``rollback_ms`` per span (15, 30, 60 s: the default horizon at 100 Hz): wall time of that push (``time.perf_counter``;
-  the re-run's share scales with the IMU rate: x10 at 1 kHz);
+- ``rollback_ms`` per span (15, 30, 60 s: the default horizon at 100 Hz): wall time of
+  that push (``time.perf_counter``; the re-run scales with the IMU rate: x10 at 1 kHz);
 - ``x_real_time``: re-run flight seconds per second of CPU;
 - ``history_samples``, ``history_kb``: what the history holds at the 60 s horizon (samples,
   and their pickled size with the snapshots);
