@@ -320,6 +320,7 @@ class FusionCore:
         if got is None:
             return
         t_snap, state, samples = got
+        self.spoof.rolled_back()
         before = self.solution()
         live = (self.modes, self.counters, self.notices, self.headings, self._history)
         self.modes = copy.deepcopy(self.modes)            # what the re-run says is not said

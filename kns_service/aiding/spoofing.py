@@ -244,6 +244,11 @@ class SpoofMonitor:
             while t_s - hist[0][0] > CALIBRATION_HISTORY_S:
                 hist.popleft()
 
+    def rolled_back(self) -> None:
+        """The filter was rolled back to before the onset (FusionCore's rollback): the
+        calibration it restored supersedes putting back the onset's."""
+        self._restore[:] = False
+
     def refused_fixes(self, t_s: float, first_refused_s, mask, aid: list) -> None:
         """GNSS epochs refused by the gate ``suspect_after`` times in a row, the first at
         ``first_refused_s`` (B,), while ``aid`` (per realization, a name or None) confirms
