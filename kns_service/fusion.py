@@ -312,24 +312,30 @@ class FusionCore:
     def _roll_back(self, t_s: float) -> None:
         """A detection at ``t_s``: the navigation state of the latest snapshot before GNSS
         was last known clean (SpoofMonitor.clean_until_s; at most ``spoofing.rollback_max_s``
-        back, and ROLLBACK_MAX_IMU_SAMPLES) is restored
-        and every sample pushed since re-run, GNSS refused by the monitor -- the spoof's
-        pull on the solution is removed. A position step: ``reset_counter`` counts it;
-        announced with how far the solution moved."""
+        and ROLLBACK_MAX_IMU_SAMPLES back) is restored and every sample pushed since
+        re-run, GNSS refused by the monitor: the spoof's pull leaves the solution. A
+        position step: ``reset_counter`` counts it; announced with how far the solution
+        moved. A re-run that re-aligned the attitude is not kept (nothing is rolled back)."""
         got = self._history.before(float(self.spoof.clean_until_s[0]), self._shared())
         if got is None:
             return
         t_snap, state, samples = got
         self.spoof.rolled_back()
-        before = self.solution()
-        live = (self.modes, self.counters, self.notices, self.headings, self._history)
+        before, current = self.solution(), self._nav_state()
+        live = (self.modes, self.counters, self.notices, self.headings, self._history,
+                self.spoof, self._spoof_seen)
         self.modes = copy.deepcopy(self.modes)            # what the re-run says is not said
         self.counters, self.notices, self.headings = dict(self.counters), [], list(self.headings)
         self._history = None
         vars(self).update(state)
         for t, sample in samples:
             self._dispatch(sample, t)
-        self.modes, self.counters, self.notices, self.headings, self._history = live
+        realigned = self.filter is None or self.spoof is not live[5]
+        (self.modes, self.counters, self.notices, self.headings, self._history, self.spoof,
+         self._spoof_seen) = live
+        if realigned:
+            vars(self).update(current)
+            return
         self._history.clear()
         self.counters["rollbacks"] += 1
         after = self.solution()

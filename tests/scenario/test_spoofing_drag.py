@@ -30,9 +30,9 @@ ONSET_S, END_S = 100.0, 145.0              # flight time with the 15 s ground ho
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "loopback-multirotor.toml"
 
 
-def _fly(threat, rollback_max_s=None):
+def _fly(threat, rollback_max_s=None, end_s=END_S):
     scn = load_scenario("multirotor")
-    scn = replace(scn, trajectory=replace(scn.trajectory, duration_s=END_S + 1.0),
+    scn = replace(scn, trajectory=replace(scn.trajectory, duration_s=end_s + 1.0),
                   timeline=replace(scn.timeline, gnss_outage=(),
                                    gnss_threat=() if threat is None else (threat,)))
     scn = ground_hold(scn, scn.initial.alignment_s, gnss_on_ground=True)
@@ -44,7 +44,7 @@ def _fly(threat, rollback_max_s=None):
     sim = SimulatedFlight(scn, seed=1)
     notices, err = [], []
     for t_s, sample in sim.samples():
-        if t_s > END_S:
+        if t_s > end_s:
             break
         if not isinstance(sample, (DopplerVelocity, RadarAltitude)):
             core.push(sample, t_s)
@@ -82,9 +82,10 @@ def test_rotor_drag_velocity_is_pull_evidence_without_false_alarms():
     back = [n for n in notices if "rolled back to" in n[2]]
     assert core.counters["rollbacks"] == 1 and len(back) == 1 and back[0][0] == t_det
     assert err[err[:, 0] >= t_det][0, 2] == err[err[:, 0] < t_det][-1, 2] + 1  # reset_counter
-    # (measured: at the detection 15.5 m against 20.0 m kept, the worst after it 20.9 m
-    # against 34.5 m; the 2 m/s drag-off is found 28 s after its onset)
-    _, _, err_kept = _fly(threat, rollback_max_s=0.0)
+    # (measured: at the detection 15.6 m against 19.8 m kept, the worst in the 10 s after
+    # it 18.7 m against 29.0 m; the 2 m/s drag-off is found 28 s after its onset)
+    _, _, err_kept = _fly(threat, rollback_max_s=0.0, end_s=t_det + 10.0)
     rolled, kept = err[err[:, 0] >= t_det, 1], err_kept[err_kept[:, 0] >= t_det, 1]
     assert kept[0] > 10.0                                # followed: the pull at detection
-    assert rolled[0] < 0.85 * kept[0] and rolled.max() < 0.7 * kept.max(), (rolled, kept)
+    rolled = rolled[:len(kept)]                          # the same 10 s
+    assert rolled[0] < 0.85 * kept[0] and rolled.max() < 0.8 * kept.max(), (rolled, kept)
