@@ -22,7 +22,7 @@ demo: $(STAMP)
 # loadgroup: the tests marked xdist_group("loopback-demo-ports") share one worker (kns demo
 # listens on the fixed ports of config/loopback*.toml; tests/packaging builds its venv once)
 test: $(STAMP)
-	$(PY) -m pytest -n 2 --dist loadgroup -q
+	$(PY) -m pytest -n 2 --dist loadgroup -q --durations=15
 
 # ArduCopter SITL (../shared/sitl) beside kns run, in a private network namespace: the box
 # flight of issue 17 with a 60 s GNSS outage, for EKF3 alone, on KNS's ODOMETRY and on its
