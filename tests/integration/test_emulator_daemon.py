@@ -179,9 +179,12 @@ def test_emulator_daemon_end_to_end(tmp_path):
     ck = report["checks"]["odometry"]
     assert ck["pose_cov_not_pd"] == ck["vel_cov_not_pd"] == ck["pose_cov_unknown"] == ck["vel_cov_unknown"] == 0
     assert ck["unsupported_frame"] == 0 and ck["quat_not_unit"] == 0
-    # reset_counter: bumped at each discontinuity (acquisition), never going back
+    # reset_counter: bumped at each discontinuity (alignment, acquisitions), never going back;
+    # a lagging daemon skips the outputs of a backlog, and with them some bumps (seen: 0 -> 3
+    # at the alignment, beside two busy loops)
     rc = [c["to"] for c in ck["reset_counter_changes"]]
-    assert 1 <= len(rc) <= 4 and all((b - a) % 256 == 1 for a, b in zip([0] + rc, rc)), ck["reset_counter_changes"]
+    steps = [(b - a) % 256 for a, b in zip([0] + rc, rc)]
+    assert rc and all(1 <= d <= 4 for d in steps) and sum(steps) <= 4, ck["reset_counter_changes"]
     # quality: high under GNSS, falling while coasting on RVS and inertial -- judged on its
     # upper envelope, the outputs that arrived fresh (a loaded machine delays some, and their
     # quality falls with their age: the daemon grows their covariance by what may happen
