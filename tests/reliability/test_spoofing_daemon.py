@@ -1,8 +1,9 @@
 """GNSS spoofing through the daemon on loopback: the emulator drags the GNSS fix east at
 0.5 m/s (position and velocity agreeing, as a spoofer makes them) for 60 s of a flight
-with the RVS; the daemon says so at CRITICAL, leaves GNSS with the reason, keeps its
-ODOMETRY / GLOBAL_POSITION_INT on the true track, and re-admits GNSS once the spoofer
-stops and the fixes agree with the INS again."""
+with the RVS; the daemon says so at CRITICAL, leaves GNSS with the reason, rolls its
+filter back to before the spoof and says how far that moved it, keeps its ODOMETRY /
+GLOBAL_POSITION_INT on the true track, and re-admits GNSS once the spoofer stops and the
+fixes agree with the INS again."""
 import numpy as np
 import pytest
 
@@ -40,6 +41,11 @@ def test_daemon_refuses_a_drag_off_and_says_so(tmp_path):
     why = [e["text"] for e in r.emulator.scorer.statustext
            if e["text"].startswith("KNS ") and "->rvs: gnss spoofing suspected" in e["text"]]
     assert why, [e["text"] for e in r.emulator.scorer.statustext]
+
+    # rolled back to before the spoof: said, and one position step in ODOMETRY's counter
+    assert r.stats["core"]["rollbacks"] == r.stats["core"]["spoofing_detections"]
+    rolled = [e for e in r.emulator.scorer.statustext if "rolled back to" in e["text"]]
+    assert rolled and rolled[0]["t_s"] >= texts[0]["t_s"], rolled
 
     rows = r.emulator.scorer.series("global_position_int")
     t_m = rows[:, 0] - HOLD_S
