@@ -200,7 +200,8 @@ class FaultProxy:
 
     ``sim_time()`` gives the simulated time now (s of motion, None before the flight).
     ``stats`` counts forwarded, dropped, duplicated, delayed, corrupted and injected
-    datagrams per direction and kind."""
+    datagrams per direction and kind; ``bursts`` holds each burst's held span (simulated s
+    at its first held datagram, at its release)."""
 
     def __init__(self, target: tuple[str, int], plan: FaultPlan | tuple, *,
                  sim_time: Callable[[], float | None], listen: tuple[str, int] = ("127.0.0.1", 0),
@@ -215,6 +216,7 @@ class FaultProxy:
         self._held: list[bytes] = []
         self._burst_until: float | None = None
         self.bursts: list[tuple[float, float]] = []
+        self._burst_from_s: float | None = None
         self._reorder_slot: bytes | None = None
         self.stats: dict[str, int] = {"up": 0, "down": 0, "up_forwarded": 0, "down_forwarded": 0}
         self.applied: dict[str, int] = {f.kind: 0 for f in self.faults}

@@ -8,9 +8,8 @@ frames then released at once
 THEN no clock model restarts (lateness is not a restart), nothing is lost, the backlog is
 caught up with its stale outputs skipped (no output is stamped inside a held span, the
 span the proxy measured in flight time; outputs resume within 2.5 held spans of its end),
-and the horizontal error
-of every output at its own time stamp stays within 2.5 m of truth (this flight's GNSS alone
-is 1.5-1.9 m off before the first stall).
+and the horizontal error of every output at its own time stamp stays within 2.5 m of
+truth (this flight's GNSS alone is 1.5-1.9 m off before the first stall).
 """
 from __future__ import annotations
 
