@@ -27,13 +27,12 @@ from .aiding.terrain import FlatTerrain, GridTerrain
 from .aiding.yaw_gsf import TiltFilter, YawGsf, YawGsfConfig, yaw_of, yaw_rotation
 from .configschema import param
 from .modes import ModeConfig, ModeController
-from .nav import calibration
+from .nav import calibration, earth
 from .nav.alignment import gyrocompass, level
 from .nav.attitude import euler_to_quat, quat_mul, quat_normalize, quat_to_dcm, quat_to_euler
 from .nav.earth import G0_MPS2
 from .nav.filter import FilterConfig, NavFilter
 from .nav.strapdown import NavState, RateIntegrator
-from .nav import earth
 from .rollback import History
 
 TEST_RATIO_MAX_AGE_S = 5.0        # fusion-timeline s: an older test ratio is not reported
@@ -322,16 +321,18 @@ class FusionCore:
         t_snap, state, samples = got
         self.spoof.rolled_back()
         before, current = self.solution(), self._nav_state()
+        monitor = self.spoof
         live = (self.modes, self.counters, self.notices, self.headings, self._history,
-                self.spoof, self._spoof_seen)
+                self._spoof_seen)
         self.modes = copy.deepcopy(self.modes)            # what the re-run says is not said
         self.counters, self.notices, self.headings = dict(self.counters), [], list(self.headings)
         self._history = None
         vars(self).update(state)
         for t, sample in samples:
             self._dispatch(sample, t)
-        realigned = self.filter is None or self.spoof is not live[5]
-        (self.modes, self.counters, self.notices, self.headings, self._history, self.spoof,
+        realigned = self.filter is None or self.spoof is not monitor   # _start: a new one
+        self.spoof = monitor
+        (self.modes, self.counters, self.notices, self.headings, self._history,
          self._spoof_seen) = live
         if realigned:
             vars(self).update(current)
